@@ -1,0 +1,16 @@
+import os
+
+from sb3_mattar import envs  # noqa: F401  (registers the mattar/ gymnasium ids)
+from sb3_mattar.common.layout import EntityGroup, EntityLayout, LayoutError
+from sb3_mattar.mattar.task_rep import TaskRepresentation, orthonormal_representations
+
+with open(os.path.join(os.path.dirname(__file__), "version.txt")) as file_handler:
+    __version__ = file_handler.read().strip()
+
+__all__ = [
+    "EntityGroup",
+    "EntityLayout",
+    "LayoutError",
+    "TaskRepresentation",
+    "orthonormal_representations",
+]
