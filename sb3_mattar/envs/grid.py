@@ -20,6 +20,7 @@ Common rules (shared with Navigation, see :class:`GridCore`):
 
 from __future__ import annotations
 
+import functools
 from typing import Any, ClassVar
 
 import numpy as np
@@ -51,12 +52,53 @@ GATHER_SIZES: dict[int, tuple[int, int, int]] = {
 }
 
 
+@functools.cache
+def grid_tables(grid_size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Lookup tables of a grid, indexed by cell ``row * grid_size + col``.
+
+    :return: ``(row [C], col [C], next_cell [C, 5], chebyshev [C, C])``; ``next_cell`` is the cell
+        an action leads to, with moves off the grid staying in place.
+    """
+    cells = np.arange(grid_size * grid_size)
+    row, col = np.divmod(cells, grid_size)
+    next_row = np.clip(row[:, None] + MOVES[None, :, 0], 0, grid_size - 1)
+    next_col = np.clip(col[:, None] + MOVES[None, :, 1], 0, grid_size - 1)
+    chebyshev = np.maximum(np.abs(row[:, None] - row[None, :]), np.abs(col[:, None] - col[None, :]))
+    tables = (row, col, next_row * grid_size + next_col, chebyshev.astype(np.int16))
+    for table in tables:
+        table.flags.writeable = False  # shared between cores
+    return tables
+
+
+@functools.cache
+def token_tables(grid_size: int, sight: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Entity tokens by cell, so that an observation is two table look-ups.
+
+    :return: ``(own [C, 3], seen [C * C, 3])``: ``own[c] = [1, row/S, col/S]`` (also the state
+        token), ``seen[a * C + b]`` the token of an entity on cell b seen from cell a:
+        ``[1, d_row/S, d_col/S]`` within sight, else zeros.
+    """
+    row, col, _, chebyshev = grid_tables(grid_size)
+    own = np.stack([np.ones_like(row), row, col], axis=-1).astype(np.float32)
+    own[:, 1:] *= np.float32(scale)
+    visible = (chebyshev <= sight).astype(np.float32)
+    d_row = (row[None, :] - row[:, None]) * np.float32(scale)
+    d_col = (col[None, :] - col[:, None]) * np.float32(scale)
+    seen = np.stack([visible, d_row * visible, d_col * visible], axis=-1).reshape(-1, TOKEN_WIDTH) + 0.0  # no -0.0
+    seen = seen.astype(np.float32)
+    for table in (own, seen):
+        table.flags.writeable = False
+    return own, seen
+
+
 class GridCore(BatchedTaskCore):
     """Batched grid world: ``n_agents`` agents and ``n_landmarks`` fixed landmarks in B copies.
 
-    Arrays: ``pos [B, N, 2]`` and ``landmarks [B, L, 2]`` (int64 cells). Subclasses choose how
-    moves resolve (:meth:`_resolve_moves`), what success is (:meth:`_success`), the reward
-    (:meth:`_reward`) and where entities start (:meth:`_spawn`).
+    Entities live on cells ``row * grid_size + col``: ``agent_cells [B, N]`` and ``landmark_cells
+    [B, L]``; moves, distances and coordinates are table look-ups (:func:`grid_tables`), so a step
+    is a handful of numpy calls whatever B and N. ``pos [B, N, 2]`` and ``landmarks [B, L, 2]``
+    give ``(row, col)`` views. Subclasses choose how moves resolve (:meth:`_resolve_moves`), what
+    success is (:meth:`_success`), the reward (:meth:`_reward`) and where entities start (:meth:`_spawn`).
 
     :param n_agents: number of agents N.
     :param n_landmarks: number of landmarks L.
@@ -92,15 +134,24 @@ class GridCore(BatchedTaskCore):
         self.episode_limit = int(episode_limit)
         self.n_actions = N_BASIC_ACTIONS
         self.layout = self._make_layout()
-        n, k = self.n_agents, self.n_agents - 1 + self.n_landmarks
-        # entity index seen by agent i in token slot j: the other agents, then the landmarks
+        self._row, self._col, self._next_cell, self._dist = grid_tables(self.grid_size)
+        n = self.n_agents
+        # entity seen by agent i in token slot j: the other agents in index order, then the landmarks
         others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int64).reshape(n, n - 1)
         self._seen_idx = np.concatenate([others, np.tile(np.arange(n, n + self.n_landmarks), (n, 1))], axis=1)
-        assert self._seen_idx.shape == (n, k)
-        cells = np.stack(np.divmod(np.arange(self.grid_size**2), self.grid_size), axis=1)
-        self._cells = cells.astype(np.int64)
-        self.pos = np.zeros((self.n_envs, n, 2), dtype=np.int64)
-        self.landmarks = np.zeros((self.n_envs, self.n_landmarks, 2), dtype=np.int64)
+        self._own_token, self._seen_token = token_tables(self.grid_size, self.sight, 1.0 / self.pos_scale)
+        self.agent_cells = np.zeros((self.n_envs, n), dtype=np.int64)
+        self.landmark_cells = np.zeros((self.n_envs, self.n_landmarks), dtype=np.int64)
+
+    @property
+    def pos(self) -> np.ndarray:
+        """Agent positions ``[B, N, 2]`` as ``(row, col)`` (a copy)."""
+        return np.stack([self._row[self.agent_cells], self._col[self.agent_cells]], axis=-1)
+
+    @property
+    def landmarks(self) -> np.ndarray:
+        """Landmark positions ``[B, L, 2]`` as ``(row, col)`` (a copy)."""
+        return np.stack([self._row[self.landmark_cells], self._col[self.landmark_cells]], axis=-1)
 
     def config(self) -> dict[str, Any]:
         return {
@@ -134,7 +185,7 @@ class GridCore(BatchedTaskCore):
         if "agents" in options or "landmarks" in options:
             self.set_positions(options.get("agents"), options.get("landmarks"), index=i)
             return
-        self.pos[i], self.landmarks[i] = self._spawn(rng)
+        self.agent_cells[i], self.landmark_cells[i] = self._spawn(rng)
 
     def _spawn(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Agents on distinct random cells; landmarks on distinct cells out of every agent's reach."""
@@ -142,11 +193,10 @@ class GridCore(BatchedTaskCore):
         if self.n_agents > n_cells:
             raise ValueError(f"{self.n_agents} agents do not fit on a {self.grid_size}x{self.grid_size} grid")
         for _ in range(1000):
-            agents = self._cells[rng.choice(n_cells, self.n_agents, replace=False)]
-            dist = np.abs(self._cells[:, None, :] - agents[None]).max(-1)  # [cells, N]
-            free = np.flatnonzero((dist > self.reach).all(1))
+            agents = rng.choice(n_cells, self.n_agents, replace=False)
+            free = np.flatnonzero((self._dist[:, agents] > self.reach).all(1))
             if len(free) >= self.n_landmarks:
-                return agents, self._cells[rng.choice(free, self.n_landmarks, replace=False)]
+                return agents, rng.choice(free, self.n_landmarks, replace=False)
         raise RuntimeError(
             f"could not place {self.n_landmarks} landmarks out of reach {self.reach} of {self.n_agents} agents "
             f"on a {self.grid_size}x{self.grid_size} grid"
@@ -154,37 +204,35 @@ class GridCore(BatchedTaskCore):
 
     def set_positions(self, agents: Any = None, landmarks: Any = None, index: int = 0) -> None:
         """Place agents ``[N, 2]`` and/or landmarks ``[L, 2]`` (``(row, col)`` cells) in copy ``index``."""
-        for name, value, target in (("agents", agents, self.pos), ("landmarks", landmarks, self.landmarks)):
+        for name, value, target in (("agents", agents, self.agent_cells), ("landmarks", landmarks, self.landmark_cells)):
             if value is None:
                 continue
             value = np.asarray(value, dtype=np.int64)
-            if value.shape != target.shape[1:]:
-                raise ValueError(f"{name} must have shape {target.shape[1:]} (row, col per entity), got {value.shape}")
+            if value.shape != (target.shape[1], 2):
+                raise ValueError(f"{name} must have shape {(target.shape[1], 2)} (row, col per entity), got {value.shape}")
             if value.min() < 0 or value.max() >= self.grid_size:
                 size = self.grid_size
                 raise ValueError(f"{name} positions must be cells of the {size}x{size} grid, got {value.tolist()}")
-            target[index] = value
+            target[index] = value[:, 0] * self.grid_size + value[:, 1]
 
     # -- dynamics -------------------------------------------------------------------------------
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         actions = np.asarray(actions, dtype=np.int64).reshape(self.n_envs, self.n_agents)
-        # off-grid moves are clipped back: the same cell, i.e. a no-op
-        target = np.clip(self.pos + MOVES[actions], 0, self.grid_size - 1)
-        self.pos = self._resolve_moves(self.pos, target)
+        # off-grid moves lead back to the same cell, i.e. a no-op
+        self.agent_cells = self._resolve_moves(self.agent_cells, self._next_cell[self.agent_cells, actions])
         self.t += 1
         success = self._success()
         reward = self._reward(success)
         truncated = (self.t >= self.episode_limit) & ~success
         return reward, success.copy(), truncated, success
 
-    def _resolve_moves(self, pos: np.ndarray, target: np.ndarray) -> np.ndarray:
+    def _resolve_moves(self, cur: np.ndarray, target: np.ndarray) -> np.ndarray:
         """Agents may share cells: every move happens."""
         return target
 
     def _reach_matrix(self) -> np.ndarray:
         """``[B, N, L]``: agent i is within reach of landmark l."""
-        diff = self.pos[:, :, None, :] - self.landmarks[:, None, :, :]
-        return np.abs(diff).max(-1) <= self.reach
+        return self._dist[self.agent_cells[:, :, None], self.landmark_cells[:, None, :]] <= self.reach
 
     def _success(self) -> np.ndarray:
         raise NotImplementedError
@@ -193,43 +241,26 @@ class GridCore(BatchedTaskCore):
         return success.astype(np.float32)
 
     # -- views ----------------------------------------------------------------------------------
-    def _entities(self) -> np.ndarray:
-        """Agents then landmarks, ``[B, N + L, 2]``."""
-        return np.concatenate([self.pos, self.landmarks], axis=1)
-
     def obs(self) -> np.ndarray:
         b, n = self.n_envs, self.n_agents
-        scale = 1.0 / self.pos_scale
-        out = np.empty((b, n, self.layout.obs_dim), dtype=np.float32)
-        out[:, :, 0] = 1.0
-        out[:, :, 1:3] = self.pos * scale
-        # every other entity relative to each agent: [B, N, N-1+L, 2]
-        rel = self._entities()[:, self._seen_idx] - self.pos[:, :, None, :]
-        visible = np.abs(rel).max(-1) <= self.sight
-        tokens = out[:, :, TOKEN_WIDTH:].reshape(b, n, -1, TOKEN_WIDTH)  # a view into out
-        tokens[..., 0] = visible
-        tokens[..., 1:] = rel * (visible * scale)[..., None]
-        return out
+        agents = self.agent_cells
+        # every other entity seen from each agent, [B, N, N-1+L], as a pair index into the token table
+        seen = np.concatenate([agents, self.landmark_cells], axis=1)[:, self._seen_idx]
+        seen += agents[:, :, None] * self.grid_size**2
+        return np.concatenate([self._own_token[agents], self._seen_token[seen].reshape(b, n, -1)], axis=-1)
 
     def state(self) -> np.ndarray:
-        ent = self._entities()
-        out = np.empty((self.n_envs, ent.shape[1], TOKEN_WIDTH), dtype=np.float32)
-        out[..., 0] = 1.0
-        out[..., 1:] = ent * (1.0 / self.pos_scale)
+        cells = np.concatenate([self.agent_cells, self.landmark_cells], axis=1)
+        out = self._own_token[cells]  # [B, N+L, 3], a fresh array
         if self.hide_unseen_in_state:
-            diff = self.pos[:, :, None, :] - self.landmarks[:, None, :, :]
-            seen = (np.abs(diff).max(-1) <= self.sight).any(1)  # [B, L]
+            seen = (self._dist[self.agent_cells[:, :, None], self.landmark_cells[:, None, :]] <= self.sight).any(1)
             out[:, self.n_agents :] *= seen[..., None]
         return out.reshape(self.n_envs, -1)
 
     def action_mask(self) -> np.ndarray:
-        row, col = self.pos[..., 0], self.pos[..., 1]
-        mask = np.empty((self.n_envs, self.n_agents, N_BASIC_ACTIONS), dtype=np.int8)
+        # an action is available where it leads to another cell (the no-op always)
+        mask = (self._next_cell[self.agent_cells] != self.agent_cells[..., None]).view(np.int8)
         mask[..., 0] = 1
-        mask[..., 1] = row > 0
-        mask[..., 2] = row < self.grid_size - 1
-        mask[..., 3] = col > 0
-        mask[..., 4] = col < self.grid_size - 1
         return mask
 
 
@@ -255,10 +286,8 @@ class SpreadCore(GridCore):
         super().__init__(n_agents=n_agents, n_envs=n_envs, task_id=task_id, **kwargs)
         self._others = ~np.eye(self.n_agents, dtype=bool)
 
-    def _resolve_moves(self, pos: np.ndarray, target: np.ndarray) -> np.ndarray:
-        size = self.grid_size
-        cur = pos[..., 0] * size + pos[..., 1]  # [B, N] cell index
-        tgt = target[..., 0] * size + target[..., 1]
+    def _resolve_moves(self, cur: np.ndarray, target: np.ndarray) -> np.ndarray:
+        tgt = target
         swap = (tgt[:, :, None] == cur[:, None, :]) & (cur[:, :, None] == tgt[:, None, :]) & self._others
         tgt = np.where(swap.any(-1), cur, tgt)
         for _ in range(self.n_agents):
@@ -266,7 +295,7 @@ class SpreadCore(GridCore):
             if not clash.any():
                 break
             tgt = np.where(clash, cur, tgt)
-        return np.stack(np.divmod(tgt, size), axis=-1)
+        return tgt
 
     def _success(self) -> np.ndarray:
         reach = self._reach_matrix()

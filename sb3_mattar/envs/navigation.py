@@ -79,13 +79,15 @@ class NavigationCore(GridCore):
         return dict(config, goal=self.goal, start=self.start, success_bonus=self.success_bonus)
 
     def _spawn(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        return np.tile(np.array(self.start), (self.n_agents, 1)), np.array([self.goal])
+        size = self.grid_size
+        start = self.start[0] * size + self.start[1]
+        return np.full(self.n_agents, start), np.array([self.goal[0] * size + self.goal[1]])
 
     def _success(self) -> np.ndarray:
         return self._reach_matrix().all(axis=(1, 2))
 
     def _reward(self, success: np.ndarray) -> np.ndarray:
-        dist = np.abs(self.pos - self.landmarks).max(-1).mean(-1)  # one goal broadcasts over agents
+        dist = self._dist[self.agent_cells, self.landmark_cells].mean(-1)  # the one goal broadcasts over agents
         return (self.success_bonus * success - dist / self.grid_size).astype(np.float32)
 
 

@@ -1,0 +1,275 @@
+"""TeamVecEnv: n_envs copies of one of our numpy task families as a single SB3 VecEnv.
+
+All copies step in one vectorised numpy call (see :class:`~sb3_mattar.envs.base.BatchedTaskCore`).
+It follows SB3's VecEnv conventions: done copies reset themselves, ``infos[i]["terminal_observation"]``
+holds the last observation, ``infos[i]["TimeLimit.truncated"]`` marks a time limit, and at the end of
+an episode ``infos[i]["is_success"]`` and ``infos[i]["episode"] = {"r", "l", "t"}`` (as SB3's
+``Monitor`` writes them, so SB3's logging and ``evaluate_policy`` work).
+
+:func:`make_team_vec_env` turns any accepted description of a task into a VecEnv.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from pettingzoo import ParallelEnv
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
+
+from sb3_mattar.common.layout import EntityLayout
+from sb3_mattar.common.team_env import TaskContractError, TeamEnv, is_team_space, team_spaces
+from sb3_mattar.envs import TASKS, make_parallel_env
+from sb3_mattar.envs.base import BatchedParallelEnv, BatchedTaskCore
+
+
+class TeamVecEnv(VecEnv):
+    """``n_envs`` copies of a batched task family (Spread, Gather, Navigation) as one SB3 VecEnv.
+
+    Spaces are those of :class:`TeamEnv`. Copy ``i`` seeded with ``s`` (``seed(s0)`` gives copy
+    ``i`` the seed ``s0 + i``) follows exactly the trajectory of a ``TeamEnv`` reset with seed ``s``.
+
+    :param env: a ``mattar/...`` id of a batched family, a family's ParallelEnv or a batched core.
+    :param n_envs: number of copies.
+    :param env_kwargs: keyword arguments of the family (with an id).
+    """
+
+    def __init__(
+        self,
+        env: str | BatchedParallelEnv | BatchedTaskCore,
+        n_envs: int = 1,
+        env_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        self.core = _batched_core(env, n_envs, env_kwargs)
+        self.layout: EntityLayout = self.core.layout
+        obs_space, act_space = team_spaces(self.layout)
+        super().__init__(self.core.n_envs, obs_space, act_space)
+        n = self.core.n_agents
+        self._agent_index = np.arange(n)[None, :]
+        self._env_index = np.arange(self.num_envs)[:, None]
+        self._actions = np.zeros((self.num_envs, n), dtype=np.int64)
+        self._mask = np.ones((self.num_envs, n, self.core.n_actions), dtype=np.int8)
+        self._returns = np.zeros(self.num_envs, dtype=np.float64)
+        self._lengths = np.zeros(self.num_envs, dtype=np.int64)
+        self._t_start = time.time()
+
+    # -- facts shared by every copy -------------------------------------------------------------
+    @property
+    def episode_limit(self) -> int:
+        return self.core.episode_limit
+
+    @property
+    def task_id(self) -> str | None:
+        return self.core.task_id
+
+    # -- VecEnv API -----------------------------------------------------------------------------
+    def reset(self) -> VecEnvObs:
+        options = [opt or None for opt in self._options]
+        self.core.reset(seeds=self._seeds, options=options)
+        self._reset_seeds()
+        self._reset_options()
+        self._returns[:] = 0.0
+        self._lengths[:] = 0
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return self._observe()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        actions = np.asarray(actions)
+        if actions.size != self._actions.size:
+            raise TaskContractError(
+                f"expected actions of shape {self._actions.shape} (n_envs, n_agents), got shape {actions.shape}"
+            )
+        self._actions = actions.reshape(self._actions.shape).astype(np.int64, copy=False)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        actions = self._actions
+        self._check_actions(actions)
+        reward, terminated, truncated, success = self.core.step(actions)
+        self._returns += reward
+        self._lengths += 1
+        dones = terminated | truncated
+        obs = self._observe()
+        infos: list[dict[str, Any]] = [{"TimeLimit.truncated": False} for _ in range(self.num_envs)]
+        if dones.any():
+            ended = np.flatnonzero(dones)
+            for i in ended:
+                infos[i] = {
+                    "terminal_observation": {key: value[i].copy() for key, value in obs.items()},
+                    "TimeLimit.truncated": bool(truncated[i] and not terminated[i]),
+                    "is_success": bool(success[i]),
+                    "episode": {
+                        "r": float(self._returns[i]),
+                        "l": int(self._lengths[i]),
+                        "t": round(time.time() - self._t_start, 6),
+                    },
+                }
+            self.core.reset(ended)
+            self._returns[ended] = 0.0
+            self._lengths[ended] = 0
+            obs = self._observe()
+        return obs, reward.astype(np.float32), dones, infos
+
+    def close(self) -> None:
+        return None
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        if attr_name in ("layout", "episode_limit", "task_id"):
+            value = getattr(self, attr_name)
+        elif attr_name == "render_mode":
+            value = None
+        elif attr_name in ("observation_space", "action_space"):
+            value = getattr(self, attr_name)
+        elif hasattr(self.core, attr_name):
+            value = getattr(self.core, attr_name)
+        else:
+            raise AttributeError(f"{type(self.core).__name__} has no attribute {attr_name!r}")
+        return [value for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        # one core serves every copy: a value applies to all of them
+        setattr(self.core, attr_name, value)
+
+    def env_method(
+        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
+    ) -> list[Any]:
+        idx = list(self._get_indices(indices))
+        if method_name == "action_masks":
+            return [self._mask[i].astype(bool) for i in idx]
+        if method_name == "state":
+            state = self.core.state()
+            return [state[i] for i in idx]
+        if method_name == "set_positions":
+            return [self.core.set_positions(*method_args, index=i, **method_kwargs) for i in idx]
+        raise AttributeError(f"TeamVecEnv.env_method knows 'action_masks', 'state', 'set_positions', not {method_name!r}")
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        # TeamVecEnv writes Monitor's "episode" infos itself, so it counts as Monitor-wrapped
+        return [wrapper_class is Monitor for _ in self._get_indices(indices)]
+
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        seeds = super().seed(seed)
+        self.action_space.seed(seeds[0])
+        return seeds
+
+    # -- helpers --------------------------------------------------------------------------------
+    def _observe(self) -> dict[str, np.ndarray]:
+        self._mask = self.core.action_mask()
+        return {"obs": self.core.obs(), "state": self.core.state(), "action_mask": self._mask}
+
+    def _check_actions(self, actions: np.ndarray) -> None:
+        if actions.min() < 0 or actions.max() >= self.core.n_actions:
+            raise TaskContractError(f"actions must be in [0, {self.core.n_actions}), got {actions.tolist()}")
+        ok = self._mask[self._env_index, self._agent_index, actions]
+        if not ok.all():
+            env_i, agent_i = (int(v[0]) for v in np.nonzero(ok == 0))
+            available = np.flatnonzero(self._mask[env_i, agent_i]).tolist()
+            raise TaskContractError(
+                f"action {int(actions[env_i, agent_i])} of agent {agent_i} in env {env_i} is outside its action mask: "
+                f"available actions are {available}"
+            )
+
+
+def _batched_core(env: Any, n_envs: int, env_kwargs: dict[str, Any] | None) -> BatchedTaskCore:
+    if isinstance(env, str):
+        penv = make_parallel_env(env, **(env_kwargs or {}))
+        if not isinstance(penv, BatchedParallelEnv):
+            raise TypeError(f"task {env!r} has no batched core; use make_team_vec_env({env!r}) for a DummyVecEnv")
+        return penv.core.spawn(n_envs)
+    if isinstance(env, BatchedParallelEnv):
+        # one copy: drive this env's own core (positions set on the instance stay visible)
+        return env.core if n_envs == 1 else env.core.spawn(n_envs)
+    if isinstance(env, BatchedTaskCore):
+        if env.n_envs != n_envs:
+            return env.spawn(n_envs)
+        return env
+    raise TypeError(
+        f"TeamVecEnv needs a mattar/ task id, a batched family ParallelEnv or a BatchedTaskCore, got {type(env).__name__}"
+    )
+
+
+def _is_batched_task(env_id: str) -> bool:
+    entry = TASKS.get(env_id)
+    return entry is not None and isinstance(entry[0], type) and issubclass(entry[0], BatchedParallelEnv)
+
+
+def _single(env: TeamEnv, n_envs: int, seed: int | None, vec_env_cls: type[VecEnv] | None, what: str) -> VecEnv:
+    if n_envs != 1:
+        raise ValueError(
+            f"a {what} instance is one env, but n_envs={n_envs} was asked for: pass n_envs=1, or a task id to get copies"
+        )
+    vec_env = (vec_env_cls or DummyVecEnv)([lambda: Monitor(env)])
+    if seed is not None:
+        vec_env.seed(seed)
+    return vec_env
+
+
+def make_team_vec_env(
+    env: Any,
+    n_envs: int = 1,
+    seed: int | None = None,
+    vec_env_cls: type[VecEnv] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+) -> VecEnv:
+    """A VecEnv with TeamEnv spaces from any description of a task.
+
+    :param env: a ``mattar/...`` id (a fast :class:`TeamVecEnv` when its family is batched and
+        ``vec_env_cls`` is None, otherwise ``vec_env_cls`` / ``DummyVecEnv`` of Monitor-wrapped
+        TeamEnvs), any gymnasium id whose env is a TeamEnv, a ``TeamEnv`` instance (``n_envs=1``),
+        a PettingZoo ``ParallelEnv`` instance (wrapped in a TeamEnv; a batched family's env gives a
+        TeamVecEnv of ``n_envs`` copies), or an SB3 VecEnv with TeamEnv spaces (returned as is).
+    :param n_envs: number of copies.
+    :param seed: seed of the first copy (copy i gets ``seed + i``), used at the next ``reset()``.
+    :param vec_env_cls: VecEnv class for non-batched paths (``DummyVecEnv`` by default).
+    :param env_kwargs: keyword arguments of the env (with an id).
+    """
+    if isinstance(env, VecEnv):
+        if not is_team_space(env.observation_space, env.action_space):
+            raise TypeError(
+                f"expected a VecEnv with TeamEnv spaces (Dict obs/state/action_mask, MultiDiscrete actions), got "
+                f"{type(env).__name__} with {env.observation_space} and {env.action_space}"
+            )
+        return env
+    if isinstance(env, str):
+        if vec_env_cls is None and _is_batched_task(env):
+            vec_env: VecEnv = TeamVecEnv(env, n_envs=n_envs, env_kwargs=env_kwargs)
+            if seed is not None:
+                vec_env.seed(seed)
+            return vec_env
+        vec_env = make_vec_env(env, n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls, env_kwargs=env_kwargs)
+        if not is_team_space(vec_env.observation_space, vec_env.action_space):
+            vec_env.close()
+            raise TypeError(
+                f"gymnasium id {env!r} does not make a TeamEnv (expected Dict obs/state/action_mask observations and "
+                f"MultiDiscrete actions, got {vec_env.observation_space} and {vec_env.action_space})"
+            )
+        return vec_env
+    if isinstance(env, TeamEnv) or isinstance(getattr(env, "unwrapped", None), TeamEnv):
+        return _single(env, n_envs, seed, vec_env_cls, "TeamEnv")
+    if isinstance(env, ParallelEnv):
+        if isinstance(env, BatchedParallelEnv) and vec_env_cls is None:
+            vec_env = TeamVecEnv(env, n_envs=n_envs)
+            if seed is not None:
+                vec_env.seed(seed)
+            return vec_env
+        return _single(TeamEnv(env), n_envs, seed, vec_env_cls, "ParallelEnv")
+    raise TypeError(
+        f"make_team_vec_env got {type(env).__name__}; it accepts a mattar/ or gymnasium env id (str), a TeamEnv, "
+        "a PettingZoo ParallelEnv or an SB3 VecEnv with TeamEnv spaces"
+    )
+
+
+def get_layout(env: Any) -> EntityLayout:
+    """The entity layout of a VecEnv (all its copies share one), a TeamEnv or a task ParallelEnv."""
+    if isinstance(env, VecEnv):
+        return env.get_attr("layout", indices=[0])[0]
+    for candidate in (env, getattr(env, "unwrapped", None)):
+        layout = getattr(candidate, "layout", None)
+        if isinstance(layout, EntityLayout):
+            return layout
+    raise TypeError(f"cannot find an entity layout on {type(env).__name__}: expected a VecEnv, TeamEnv or task ParallelEnv")
