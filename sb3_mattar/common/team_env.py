@@ -64,6 +64,9 @@ class TeamEnv(gym.Env):
     :param task_id: name of the task; default ``parallel_env.task_id`` or the env's metadata name.
     :param episode_limit: maximum episode length; default from ``parallel_env.episode_limit``
         (or ``max_cycles`` / ``max_steps``). When given, TeamEnv truncates episodes at this length.
+    :param invalid_action: what an action outside the action mask does: ``"raise"`` a
+        :class:`TaskContractError` (default), or ``"noop"``: it becomes action 0 (for checkers that
+        sample from the action space without masks, like gymnasium's and SB3's ``check_env``).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -74,7 +77,11 @@ class TeamEnv(gym.Env):
         layout: EntityLayout | None = None,
         task_id: str | None = None,
         episode_limit: int | None = None,
+        invalid_action: str = "raise",
     ) -> None:
+        if invalid_action not in ("raise", "noop"):
+            raise ValueError(f"invalid_action must be 'raise' or 'noop', got {invalid_action!r}")
+        self.invalid_action = invalid_action
         for attr in ("possible_agents", "reset", "step", "action_space", "observation_space"):
             if not hasattr(parallel_env, attr):
                 raise TypeError(
@@ -331,6 +338,8 @@ class TeamEnv(gym.Env):
             raise TaskContractError(f"actions must be in [0, {self.n_actions}), got {actions.tolist()}")
         ok = self._mask[self._agent_range, actions]
         if not ok.all():
+            if self.invalid_action == "noop":
+                return np.where(ok, actions, 0)
             i = int(np.flatnonzero(ok == 0)[0])
             available = np.flatnonzero(self._mask[i]).tolist()
             raise TaskContractError(

@@ -64,12 +64,17 @@ def make_parallel_env(task: str, **kwargs: Any) -> ParallelEnv:
     return cls(**kwargs)
 
 
-def make_team_env(task: str, **kwargs: Any) -> gym.Env:
-    """Gymnasium entry point of every ``mattar/`` id: the task's ParallelEnv wrapped in a TeamEnv."""
+def make_team_env(task: str, invalid_action: str = "raise", **kwargs: Any) -> gym.Env:
+    """Gymnasium entry point of every ``mattar/`` id: the task's ParallelEnv wrapped in a TeamEnv.
+
+    :param task: the task id.
+    :param invalid_action: TeamEnv's handling of actions outside the mask (``"raise"`` or ``"noop"``).
+    :param kwargs: keyword arguments of the family class.
+    """
     from sb3_mattar.common.team_env import TeamEnv
 
     penv = make_parallel_env(task, **kwargs)
-    return TeamEnv(penv, task_id=getattr(penv, "task_id", task))
+    return TeamEnv(penv, task_id=getattr(penv, "task_id", task), invalid_action=invalid_action)
 
 
 def make_batched_core(task: str, n_envs: int, **kwargs: Any) -> BatchedTaskCore | None:
