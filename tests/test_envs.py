@@ -305,8 +305,10 @@ def test_navigation_goals():
 
 def test_navigation_any_goal_and_goal_attribute():
     env = gym.make("mattar/Navigation-v0", goal=(3, 4))
-    assert env.parallel_env.goal == (3, 4)
-    assert gym.make("mattar/Navigation-5-v0").parallel_env.goal == SOURCE_GOALS[5]
+    assert env.goal == env.parallel_env.goal == (3, 4)
+    assert env.task_id == "mattar/Navigation-v0?goal=3,4"
+    assert gym.make("mattar/Navigation-5-v0").goal == SOURCE_GOALS[5]
+    assert gym.make("mattar/Navigation-unseen-2-v0").goal == UNSEEN_GOALS[2]
     with pytest.raises(ValueError, match="needs a goal"):
         gym.make("mattar/Navigation-v0")
     with pytest.raises(ValueError, match="off the 15x15 grid"):

@@ -74,7 +74,10 @@ def make_team_env(task: str, invalid_action: str = "raise", **kwargs: Any) -> gy
     from sb3_mattar.common.team_env import TeamEnv
 
     penv = make_parallel_env(task, **kwargs)
-    return TeamEnv(penv, task_id=getattr(penv, "task_id", task), invalid_action=invalid_action)
+    env = TeamEnv(penv, task_id=getattr(penv, "task_id", task), invalid_action=invalid_action)
+    if isinstance(penv, NavigationEnv):
+        env.goal = penv.goal  # every Navigation env exposes its goal, the gymnasium one too
+    return env
 
 
 def make_batched_core(task: str, n_envs: int, **kwargs: Any) -> BatchedTaskCore | None:
