@@ -2,6 +2,7 @@ import os
 
 from sb3_mattar import envs  # noqa: F401  (registers the mattar/ gymnasium ids)
 from sb3_mattar.common.layout import EntityGroup, EntityLayout, LayoutError
+from sb3_mattar.mattar import MATTAR, PINPolicy
 from sb3_mattar.mattar.task_rep import TaskRepresentation, orthonormal_representations
 
 with open(os.path.join(os.path.dirname(__file__), "version.txt")) as file_handler:
@@ -11,6 +12,8 @@ __all__ = [
     "EntityGroup",
     "EntityLayout",
     "LayoutError",
+    "MATTAR",
+    "PINPolicy",
     "TaskRepresentation",
     "orthonormal_representations",
 ]

@@ -1,3 +1,14 @@
+from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer
+from sb3_mattar.mattar.mattar import MATTAR, TaskInfo
+from sb3_mattar.mattar.policies import PINPolicy
 from sb3_mattar.mattar.task_rep import TaskRepresentation, orthonormal_representations
 
-__all__ = ["TaskRepresentation", "orthonormal_representations"]
+__all__ = [
+    "MATTAR",
+    "EpisodeBatch",
+    "EpisodeBuffer",
+    "PINPolicy",
+    "TaskInfo",
+    "TaskRepresentation",
+    "orthonormal_representations",
+]

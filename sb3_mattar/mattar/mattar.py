@@ -1,0 +1,852 @@
+"""MATTAR: multi-agent multi-task value decomposition with task representations (DESIGN.md section 3)."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import pathlib
+import sys
+import time
+import warnings
+from collections import deque
+from collections.abc import Sequence
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import safe_mean
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_mattar.common.layout import EntityLayout, LayoutError
+from sb3_mattar.common.utils import make_task_vec_env, task_episode_limit, task_id_of, task_layout
+from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer
+from sb3_mattar.mattar.policies import _MASKED, PINPolicy
+from sb3_mattar.mattar.task_rep import orthonormal_representations
+
+SelfMATTAR = TypeVar("SelfMATTAR", bound="MATTAR")
+
+TASK_REPS = ("learned", "zero")
+
+
+@dataclasses.dataclass
+class TaskInfo:
+    """What the model knows about one task (saved with the model).
+
+    :param task_id: the task's id.
+    :param layout: its entity layout.
+    :param z: its representation ``[task_rep_dim]`` (fixed for sources, inferred by ``adapt`` otherwise).
+    :param is_source: whether it is a source task (policy trained on it with a fixed z).
+    :param episode_limit: its episode length limit, when known.
+    """
+
+    task_id: str
+    layout: EntityLayout
+    z: np.ndarray
+    is_source: bool
+    episode_limit: int | None = None
+
+
+class TaskRunner:
+    """Everything needed to collect episodes of one training task (not saved): VecEnv, buffer, GRU state."""
+
+    def __init__(self, info: TaskInfo, vec_env: VecEnv, buffer: EpisodeBuffer, stats_window_size: int) -> None:
+        self.info, self.vec_env, self.buffer = info, vec_env, buffer
+        self.last_obs: dict[str, np.ndarray] | None = None
+        self.hidden: th.Tensor | None = None
+        self.ep_rewards: deque = deque(maxlen=stats_window_size)
+        self.ep_successes: deque = deque(maxlen=stats_window_size)
+        self.n_episodes = 0
+
+
+class MATTAR(BaseAlgorithm):
+    """Multi-Agent Task TrAnsfer via task Representation (MATTAR), policy side.
+
+    Value decomposition (QMIX with a population-invariant network, :class:`PINPolicy`) trained on
+    several source tasks at once, each conditioned on its fixed task representation z (random
+    orthonormal vectors, Gram-Schmidt). Each source task has its own VecEnv (``n_envs`` copies),
+    episode buffer and z. Tasks are visited round-robin: one rollout collects ``n_envs`` episodes
+    of a task, then ``gradient_steps`` updates per collected episode follow; every update samples
+    ``batch_size`` episodes from each source buffer and sums the per-task double-Q TD losses.
+
+    Defaults follow the paper / pymarl's QMIX (DESIGN.md section 3): gamma 0.99, batch 32
+    episodes, buffer 5000 episodes, lr 5e-4 with RMSprop (alpha 0.99, eps 1e-5; pass
+    ``policy_kwargs=dict(optimizer_class=th.optim.Adam)`` for Adam), grad-norm clip 10, target
+    update every 200 episodes (counted over all tasks), epsilon 1.0 -> 0.05 over 50k steps.
+
+    Time limits are not terminal states: a truncated episode bootstraps from its last observation,
+    a terminated one does not.
+
+    :param policy: ``"PINPolicy"`` or a policy class.
+    :param env: the source task(s): one env id / TeamEnv / PettingZoo ParallelEnv / VecEnv, or a list.
+    :param learning_rate: learning rate (constant or schedule of the remaining progress).
+    :param buffer_size: episodes kept per task.
+    :param batch_size: episodes sampled per task per update.
+    :param gamma: discount factor.
+    :param target_update_interval: episodes (over all tasks) between hard target network updates.
+    :param exploration_initial_eps: initial epsilon of epsilon-greedy.
+    :param exploration_final_eps: final epsilon.
+    :param exploration_steps: env steps (over all tasks) of the linear epsilon decay.
+    :param max_grad_norm: gradient norm clip.
+    :param gradient_steps: gradient steps per collected episode (may be fractional, e.g. 0.5).
+    :param n_envs: parallel copies of each task.
+    :param task_rep: ``"learned"`` (z of each task) or ``"zero"`` (z = 0 on non-source tasks: the
+        paper's "0 task rep." ablation).
+    :param use_task_rep: False removes z from the networks and skips phase 1 (the paper's
+        "w/o task rep." ablation).
+    :param task_rep_dim: dimension m of z (>= number of source tasks).
+    :param repr_steps: random-policy samples per source task for phase 1 (representation learning).
+    :param lambda1: weight of the observation prediction loss of the explainer.
+    :param lambda2: weight of the reward prediction loss of the explainer.
+    :param lambda_h: weight of the entropy term when inferring an unseen task's z.
+    :param obs_dtype: storage dtype of observations and states in the buffers (``"float32"`` or ``"float16"``).
+    :param vec_env_cls: VecEnv class for the task copies (default: the family's fast TeamVecEnv / DummyVecEnv).
+    :param env_kwargs: keyword arguments to build envs given by id.
+    :param policy_kwargs: extra arguments of the policy (network sizes, optimizer).
+    :param stats_window_size: episodes averaged in the rollout statistics.
+    :param tensorboard_log: TensorBoard log folder (None: no logging).
+    :param verbose: 0 silent, 1 info, 2 debug.
+    :param seed: seed of torch, numpy, exploration, buffer sampling and the envs.
+    :param device: torch device (``"auto"``).
+    :param _init_setup_model: whether to build the networks at creation.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"PINPolicy": PINPolicy}
+    policy: PINPolicy
+
+    def __init__(
+        self,
+        policy: str | type[PINPolicy],
+        env: GymEnv | str | Sequence[GymEnv | str] | None,
+        learning_rate: float | Schedule = 5e-4,
+        buffer_size: int = 5000,
+        batch_size: int = 32,
+        gamma: float = 0.99,
+        target_update_interval: int = 200,
+        exploration_initial_eps: float = 1.0,
+        exploration_final_eps: float = 0.05,
+        exploration_steps: int = 50_000,
+        max_grad_norm: float = 10.0,
+        gradient_steps: float = 1.0,
+        n_envs: int = 8,
+        task_rep: str = "learned",
+        use_task_rep: bool = True,
+        task_rep_dim: int = 32,
+        repr_steps: int = 50_000,
+        lambda1: float = 1.0,
+        lambda2: float = 10.0,
+        lambda_h: float = 0.1,
+        obs_dtype: str = "float32",
+        vec_env_cls: type[VecEnv] | None = None,
+        env_kwargs: dict[str, Any] | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        super().__init__(
+            policy,
+            env=None,
+            learning_rate=learning_rate,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            support_multi_env=True,
+            seed=seed,
+        )
+        if task_rep not in TASK_REPS:
+            raise ValueError(f"task_rep must be one of {TASK_REPS}, got {task_rep!r}")
+        if obs_dtype not in ("float32", "float16"):
+            raise ValueError(f"obs_dtype must be 'float32' or 'float16', got {obs_dtype!r}")
+        self.buffer_size = buffer_size
+        self.batch_size = batch_size
+        self.gamma = gamma
+        self.target_update_interval = target_update_interval
+        self.exploration_initial_eps = exploration_initial_eps
+        self.exploration_final_eps = exploration_final_eps
+        self.exploration_steps = exploration_steps
+        self.exploration_rate = exploration_initial_eps
+        self.max_grad_norm = max_grad_norm
+        self.gradient_steps = gradient_steps
+        self.n_envs = n_envs
+        self.task_rep = task_rep
+        self.use_task_rep = use_task_rep
+        self.task_rep_dim = task_rep_dim
+        self.repr_steps = repr_steps
+        self.lambda1 = lambda1
+        self.lambda2 = lambda2
+        self.lambda_h = lambda_h
+        self.obs_dtype = obs_dtype
+        self.vec_env_cls = vec_env_cls
+        self.env_kwargs = env_kwargs
+        # the task registry: task id -> TaskInfo (saved); sources keep their z for good
+        self.task_registry: dict[str, TaskInfo] = {}
+        self.model_layout: EntityLayout | None = None
+        self.representation_ready = False
+        self.current_task: str | None = None
+        self._episodes_since_target_update = 0
+        self._gradient_step_debt = 0.0
+        self._rollout_index = 0
+        self._runners: dict[str, TaskRunner] = {}
+
+        if env is not None:
+            self._set_training_tasks(env)
+        elif _init_setup_model:
+            raise ValueError("MATTAR needs at least one source task (env=...)")
+        if _init_setup_model:
+            self._setup_model()
+
+    # -- setup ---------------------------------------------------------------------------------
+    def _setup_model(self) -> None:
+        if self.model_layout is None:
+            raise ValueError("MATTAR has no task: give it source tasks (env=...) before building the networks")
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        self._rng = np.random.default_rng(self.seed)
+        self.policy = self.policy_class(
+            self.observation_space,
+            self.action_space,
+            self.lr_schedule,
+            layout=self.model_layout,
+            task_rep_dim=self.task_rep_dim,
+            use_task_rep=self.use_task_rep,
+            **self.policy_kwargs,
+        ).to(self.device)
+
+    def set_random_seed(self, seed: int | None = None) -> None:
+        if seed is None:
+            return
+        super().set_random_seed(seed)
+        self._rng = np.random.default_rng(seed)
+        for k, runner in enumerate(self._runners.values()):
+            runner.vec_env.seed(seed + 1000 * k)
+
+    def _setup_representation(self) -> None:
+        """Phase 1 (representation learning) hook, run once by ``learn()`` when ``use_task_rep``.
+
+        A no-op for now: the source z are fixed at registration, so the policy trains without the
+        explainer. The explainer integration fills this in (random-policy collection of
+        ``repr_steps`` per source task and explainer training with ``lambda1``/``lambda2``).
+        """
+
+    def _make_vec_env(self, env: Any, n_envs: int | None = None, seed: int | None = None) -> VecEnv:
+        return make_task_vec_env(
+            env, n_envs=n_envs or self.n_envs, seed=seed, vec_env_cls=self.vec_env_cls, env_kwargs=self.env_kwargs
+        )
+
+    def _set_training_tasks(self, env: Any) -> None:
+        """Make ``env`` (one task or a list) the tasks trained on: register them, build VecEnvs and buffers.
+
+        A task id already registered keeps its z (a source, or a task adapted earlier: fine-tuning
+        with z fixed). A new id becomes a source with the next orthonormal z.
+        """
+        envs = list(env) if isinstance(env, (list, tuple)) else [env]
+        if not envs:
+            raise ValueError("need at least one source task, got an empty list")
+        runners: dict[str, TaskRunner] = {}
+        for k, task in enumerate(envs):
+            seed = None if self.seed is None else self.seed + 1000 * k
+            vec_env = self._make_vec_env(task, seed=seed)
+            task_id = task_id_of(task, vec_env, default=f"task-{len(self.task_registry) + k}")
+            if task_id in runners:
+                raise ValueError(f"task {task_id!r} appears twice among the training tasks")
+            layout = task_layout(vec_env)
+            self._check_layout(layout, task_id)
+            info = self.task_registry.get(task_id) or self._new_source(task_id, layout, n_new=len(envs))
+            info.layout, info.episode_limit = layout, task_episode_limit(vec_env)
+            self.task_registry[task_id] = info
+            buffer = EpisodeBuffer(layout, info.episode_limit, self.buffer_size, vec_env.num_envs, np.dtype(self.obs_dtype))
+            runners[task_id] = TaskRunner(info, vec_env, buffer, self._stats_window_size)
+        self._runners = runners
+        first = next(iter(runners.values()))
+        self.env = first.vec_env
+        self.n_envs = first.vec_env.num_envs
+        if getattr(self, "observation_space", None) is None:
+            self.observation_space = first.vec_env.observation_space
+            self.action_space = first.vec_env.action_space
+        if self.current_task is None:
+            self.current_task = first.info.task_id
+        self._last_obs = None
+
+    def _check_layout(self, layout: EntityLayout, task_id: str) -> None:
+        if self.model_layout is None:
+            self.model_layout = layout
+            return
+        layout.check_compatible(self.model_layout, name=f"task {task_id!r}", other_name="the model")
+        if self.model_layout.agent_state_group is None and (
+            layout.n_agents != self.model_layout.n_agents or layout.state_dim != self.model_layout.state_dim
+        ):
+            raise LayoutError(
+                f"task {task_id!r} has a flat layout with {layout.n_agents} agents and state width {layout.state_dim}, "
+                f"the model has {self.model_layout.n_agents} and {self.model_layout.state_dim}: without an entity "
+                "layout the mixer cannot change team size"
+            )
+
+    def _new_source(self, task_id: str, layout: EntityLayout, n_new: int) -> TaskInfo:
+        """A new source task with the next Gram-Schmidt z (the first k rows do not depend on how many follow)."""
+        index = sum(info.is_source for info in self.task_registry.values())
+        n_total = max(index + 1, n_new)
+        if n_total > self.task_rep_dim:
+            raise ValueError(
+                f"{n_total} source tasks but task_rep_dim={self.task_rep_dim}: orthogonal task representations "
+                "need task_rep_dim >= number of sources"
+            )
+        z = orthonormal_representations(self.task_rep_dim, self.task_rep_dim, seed=self.seed)[index]
+        return TaskInfo(task_id=task_id, layout=layout, z=z, is_source=True)
+
+    # -- task registry -------------------------------------------------------------------------
+    @property
+    def task_ids(self) -> list[str]:
+        return list(self.task_registry)
+
+    @property
+    def source_task_ids(self) -> list[str]:
+        return [k for k, info in self.task_registry.items() if info.is_source]
+
+    @property
+    def training_task_ids(self) -> list[str]:
+        """The tasks ``learn()`` collects from (those with a VecEnv and buffer now)."""
+        return list(self._runners)
+
+    def get_task(self, task_id: str) -> TaskInfo:
+        """The registry entry of ``task_id`` (KeyError naming the known tasks if unknown)."""
+        if task_id not in self.task_registry:
+            raise KeyError(f"unknown task {task_id!r}; known tasks: {self.task_ids} (register it, e.g. with adapt())")
+        return self.task_registry[task_id]
+
+    def get_task_env(self, task_id: str) -> VecEnv:
+        return self._runner(task_id).vec_env
+
+    def get_task_buffer(self, task_id: str) -> EpisodeBuffer:
+        return self._runner(task_id).buffer
+
+    def _runner(self, task_id: str) -> TaskRunner:
+        if task_id not in self._runners:
+            raise KeyError(f"task {task_id!r} has no VecEnv/buffer in this model; training tasks: {self.training_task_ids}")
+        return self._runners[task_id]
+
+    def register_task(
+        self, task_id: str, z: np.ndarray, layout: EntityLayout | None = None, episode_limit: int | None = None
+    ) -> TaskInfo:
+        """Register (or update) a non-source task with its representation z (used by ``adapt``)."""
+        z = np.asarray(z, dtype=np.float32).reshape(-1)
+        if z.shape != (self.task_rep_dim,):
+            raise ValueError(f"z must have shape ({self.task_rep_dim},), got {z.shape}")
+        old = self.task_registry.get(task_id)
+        if old is not None and old.is_source:
+            raise ValueError(f"task {task_id!r} is a source task; its z is fixed")
+        if layout is None and old is None:
+            raise ValueError(f"task {task_id!r} is new: give its layout")
+        layout = layout or old.layout
+        self._check_layout(layout, task_id)
+        info = TaskInfo(task_id, layout, z, is_source=False, episode_limit=episode_limit or (old and old.episode_limit))
+        self.task_registry[task_id] = info
+        return info
+
+    def set_task(self, task_id: str) -> None:
+        """Make ``predict`` use ``task_id`` when the observation alone does not say which task it is."""
+        self.get_task(task_id)
+        self.current_task = task_id
+
+    def task_z(self, task_id: str) -> np.ndarray:
+        """The z fed to the policy on ``task_id`` (zeros for non-source tasks with ``task_rep="zero"``)."""
+        info = self.get_task(task_id)
+        if self.task_rep == "zero" and not info.is_source:
+            return np.zeros(self.task_rep_dim, dtype=np.float32)
+        return info.z
+
+    def _z_tensor(self, z: np.ndarray | None, batch: int) -> th.Tensor | None:
+        if not self.use_task_rep:
+            return None
+        return th.as_tensor(np.asarray(z, dtype=np.float32), device=self.device).reshape(1, -1).expand(batch, -1)
+
+    # -- learning ------------------------------------------------------------------------------
+    def _epsilon(self) -> float:
+        frac = min(1.0, self.num_timesteps / max(1, self.exploration_steps))
+        return self.exploration_initial_eps + frac * (self.exploration_final_eps - self.exploration_initial_eps)
+
+    def learn(
+        self: SelfMATTAR,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "MATTAR",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfMATTAR:
+        """Train the policy on the source tasks for ``total_timesteps`` env steps (over all tasks).
+
+        Runs phase 1 (``_setup_representation``) first, once, when ``use_task_rep``. On a
+        KeyboardInterrupt the running episodes are dropped, the model is left consistent (it can
+        be saved and trained further) and the interrupt is re-raised.
+
+        :param total_timesteps: env steps to collect (each vectorised step counts ``n_envs``).
+        :param callback: SB3 callback(s), called after every vectorised env step.
+        :param log_interval: log every ``log_interval`` rollouts (one rollout = ``n_envs`` episodes of one task).
+        :param tb_log_name: TensorBoard run name.
+        :param reset_num_timesteps: reset the step counter (and the envs).
+        :param progress_bar: show SB3's progress bar.
+        """
+        if not self._runners:
+            raise ValueError("no training task: pass env= to MATTAR.load(), or call set_env(), before learn()")
+        if self.use_task_rep and not self.representation_ready:
+            self._setup_representation()
+            self.representation_ready = True
+        last_obs = self._last_obs
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        self._reset_runners(force=reset_num_timesteps, first_obs=None if self._last_obs is last_obs else self._last_obs)
+        callback.on_training_start(locals(), globals())
+        runners = list(self._runners.values())
+        try:
+            while self.num_timesteps < total_timesteps:
+                runner = runners[self._rollout_index % len(runners)]
+                self._rollout_index += 1
+                n_episodes = self._collect_rollout(runner, callback)
+                if n_episodes is None:
+                    break
+                self._after_episodes(n_episodes)
+                if log_interval and self._rollout_index % log_interval == 0:
+                    self.dump_logs()
+        except KeyboardInterrupt:
+            # an interrupted step may have left an env half-stepped: restart all running episodes
+            for runner in runners:
+                runner.last_obs = None
+            self._last_obs = None
+            callback.on_training_end()
+            raise
+        callback.on_training_end()
+        return self
+
+    def _reset_runners(self, force: bool, first_obs: dict[str, np.ndarray] | None = None) -> None:
+        for k, runner in enumerate(self._runners.values()):
+            if not force and runner.last_obs is not None:
+                continue
+            obs = first_obs if (k == 0 and first_obs is not None) else runner.vec_env.reset()
+            runner.last_obs = obs
+            n_agents = runner.info.layout.n_agents
+            runner.hidden = self.policy.agent_net.initial_state(runner.vec_env.num_envs * n_agents)
+            runner.buffer.start(obs["obs"], obs["state"], obs["action_mask"])
+        self._last_obs = next(iter(self._runners.values())).last_obs
+
+    def _collect_rollout(self, runner: TaskRunner, callback: BaseCallback) -> int | None:
+        """Step one task's VecEnv until ``n_envs`` episodes end; None when a callback stops training."""
+        vec_env, buffer, layout = runner.vec_env, runner.buffer, runner.info.layout
+        n_envs, n_agents = vec_env.num_envs, layout.n_agents
+        z = self._z_tensor(self.task_z(runner.info.task_id), n_envs)
+        self.policy.set_training_mode(False)
+        callback.on_rollout_start()
+        finished = 0
+        while finished < n_envs:
+            obs = runner.last_obs
+            self.exploration_rate = self._epsilon()
+            actions, runner.hidden = self.policy.act(
+                th.as_tensor(obs["obs"], dtype=th.float32),
+                th.as_tensor(obs["action_mask"]).bool(),
+                layout,
+                z,
+                runner.hidden,
+                self.exploration_rate,
+                self._rng,
+            )
+            new_obs, rewards, dones, infos = vec_env.step(actions)
+            self.num_timesteps += n_envs
+            done_idx = np.flatnonzero(dones)
+            next_obs = _with_terminal_obs(new_obs, infos, done_idx)
+            truncated = np.array([infos[i].get("TimeLimit.truncated", False) for i in done_idx], dtype=bool)
+            terminated = np.zeros(n_envs, dtype=bool)
+            terminated[done_idx] = ~truncated
+            buffer.add_step(actions, rewards, terminated, next_obs["obs"], next_obs["state"], next_obs["action_mask"])
+            if done_idx.size:
+                buffer.finish(done_idx)
+                buffer.start(new_obs["obs"], new_obs["state"], new_obs["action_mask"], done_idx)
+                hidden = runner.hidden.view(1, n_envs, n_agents, -1)
+                hidden[:, done_idx] = 0.0
+                finished += done_idx.size
+                self._record_episodes(runner, infos, done_idx)
+            self._update_info_buffer(infos, dones)
+            runner.last_obs = new_obs
+            self._last_obs = new_obs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                callback.on_rollout_end()
+                return None
+        callback.on_rollout_end()
+        return finished
+
+    def _record_episodes(self, runner: TaskRunner, infos: list[dict[str, Any]], done_idx: np.ndarray) -> None:
+        for i in done_idx:
+            info = infos[i]
+            runner.n_episodes += 1
+            self._episode_num += 1
+            if "episode" in info:
+                runner.ep_rewards.append(info["episode"]["r"])
+            if "is_success" in info:
+                runner.ep_successes.append(float(info["is_success"]))
+
+    def _after_episodes(self, n_episodes: int) -> None:
+        """Gradient steps owed for ``n_episodes`` new episodes, then the target update schedule."""
+        self._gradient_step_debt += n_episodes * self.gradient_steps
+        n_steps = int(self._gradient_step_debt)
+        if n_steps > 0 and any(r.buffer.can_sample(self.batch_size) for r in self._runners.values()):
+            self._gradient_step_debt -= n_steps
+            self.train(n_steps)
+        self._episodes_since_target_update += n_episodes
+        if self._episodes_since_target_update >= self.target_update_interval:
+            self._episodes_since_target_update %= self.target_update_interval
+            self.policy.update_target()
+
+    def train(self, gradient_steps: int, batch_size: int | None = None) -> None:
+        """``gradient_steps`` updates; each sums the TD losses of a batch from every source buffer."""
+        batch_size = batch_size or self.batch_size
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        runners = [r for r in self._runners.values() if r.buffer.can_sample(batch_size)]
+        params = self.policy.online_parameters()
+        losses, q_taken = [], []
+        for _ in range(gradient_steps):
+            loss = th.zeros((), device=self.device)
+            for runner in runners:
+                batch = runner.buffer.sample(batch_size, self._rng)
+                task_loss, q_mean = self._td_loss(batch, runner.info)
+                loss = loss + task_loss
+                q_taken.append(q_mean)
+            self.policy.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+            self.policy.optimizer.step()
+            losses.append(loss.detach())
+        self._n_updates += gradient_steps
+        # one sync per train() call, not per update
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", th.stack(losses).mean().item())
+        self.logger.record("train/q_taken_mean", th.stack(q_taken).mean().item())
+
+    def _td_loss(self, batch: EpisodeBatch, info: TaskInfo) -> tuple[th.Tensor, th.Tensor]:
+        """Masked double-Q TD loss of a batch of episodes of one task, and the mean chosen Q_tot."""
+        policy, layout = self.policy, info.layout
+        obs, state, avail = (x.to(self.device) for x in (batch.obs, batch.state, batch.avail))
+        actions, reward, terminated, filled = (x.to(self.device) for x in batch[3:])
+        z = self._z_tensor(info.z, obs.shape[0])
+        q, _ = policy.agent_net(obs, layout, z)  # [B, T+1, n, A], online over the whole sequence
+        q_taken = q[:, :-1].gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        q_tot = policy.mixer(q_taken, state[:, :-1], layout, z)
+        with th.no_grad():
+            q_target, _ = policy.agent_net_target(obs, layout, z)
+            # double Q: the online network picks the next action among the available ones
+            next_actions = q[:, 1:].detach().masked_fill(~avail[:, 1:], _MASKED).argmax(-1, keepdim=True)
+            q_next = q_target[:, 1:].gather(-1, next_actions).squeeze(-1)
+            target_tot = policy.mixer_target(q_next, state[:, 1:], layout, z)
+            targets = reward + self.gamma * (1.0 - terminated) * target_tot
+        td = (q_tot - targets) * filled
+        n_filled = filled.sum()
+        loss = (td**2).sum() / n_filled
+        return loss, ((q_tot.detach() * filled).sum() / n_filled)
+
+    # -- logging -------------------------------------------------------------------------------
+    def dump_logs(self) -> None:
+        """Write the rollout statistics (overall and per task) and the time figures."""
+        elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
+        fps = int((self.num_timesteps - self._num_timesteps_at_start) / elapsed)
+        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
+        rewards = [r for runner in self._runners.values() for r in runner.ep_rewards]
+        successes = [s for runner in self._runners.values() for s in runner.ep_successes]
+        if rewards:
+            self.logger.record("rollout/ep_rew_mean", safe_mean(rewards))
+        if self.ep_info_buffer:
+            self.logger.record("rollout/ep_len_mean", safe_mean([ep["l"] for ep in self.ep_info_buffer]))
+        if successes:
+            self.logger.record("rollout/success_rate", safe_mean(successes))
+        if len(self._runners) > 1:
+            for task_id, runner in self._runners.items():
+                short = task_id.split("/")[-1]
+                if runner.ep_rewards:
+                    self.logger.record(f"rollout/ep_rew_mean_{short}", safe_mean(list(runner.ep_rewards)))
+                if runner.ep_successes:
+                    self.logger.record(f"rollout/success_rate_{short}", safe_mean(list(runner.ep_successes)))
+        self.logger.record("train/epsilon", self.exploration_rate)
+        self.logger.record("time/fps", fps)
+        self.logger.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(step=self.num_timesteps)
+
+    # -- acting --------------------------------------------------------------------------------
+    def _resolve_task(self, obs: np.ndarray, task_id: str | None) -> TaskInfo:
+        """The task an observation comes from: ``task_id``, else the unique task of that shape, else ``current_task``."""
+        if task_id is not None:
+            return self.get_task(task_id)
+        shape = tuple(obs.shape[-2:])
+        matching = [i for i in self.task_registry.values() if (i.layout.n_agents, i.layout.obs_dim) == shape]
+        if len(matching) == 1:
+            return matching[0]
+        if self.current_task is not None and self.current_task in {i.task_id for i in matching}:
+            return self.task_registry[self.current_task]
+        if not matching:
+            known = {k: (i.layout.n_agents, i.layout.obs_dim) for k, i in self.task_registry.items()}
+            raise ValueError(
+                f"observation 'obs' has shape {obs.shape}: expected [..., n_agents, obs_dim] of a known task "
+                f"(task id -> (n_agents, obs_dim): {known})"
+            )
+        raise ValueError(
+            f"observation shape {shape} fits several tasks {[i.task_id for i in matching]}: pass task_id= or call set_task()"
+        )
+
+    def predict(
+        self,
+        observation: dict[str, np.ndarray],
+        state: np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+        task_id: str | None = None,
+        z: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Team actions for a TeamEnv observation (single ``[n_agents, ...]`` or batched ``[N, n_agents, ...]``).
+
+        Actions respect ``action_mask``. ``state`` is the GRU state ``[N, n_agents, hidden]`` returned
+        by the previous call (None at the start); ``episode_start`` resets it per env. The task's z
+        comes from the registry (``task_id``, or the task the observation shape identifies, or
+        ``set_task``); ``z`` overrides it. ``deterministic=False`` explores with
+        ``exploration_final_eps``.
+
+        :return: ``(actions [n_agents] or [N, n_agents], next GRU state [N, n_agents, hidden])``
+        """
+        if not isinstance(observation, dict) or "obs" not in observation or "action_mask" not in observation:
+            raise ValueError(
+                f"expected a TeamEnv observation dict with keys 'obs' and 'action_mask', got {type(observation).__name__}"
+            )
+        obs = np.asarray(observation["obs"], dtype=np.float32)
+        if obs.ndim not in (2, 3):
+            raise ValueError(f"observation 'obs' must be [n_agents, obs_dim] or [N, n_agents, obs_dim], got shape {obs.shape}")
+        info = self._resolve_task(obs, task_id)
+        layout = info.layout
+        if obs.shape[-2:] != (layout.n_agents, layout.obs_dim):
+            raise ValueError(
+                f"observation 'obs' has shape {obs.shape} but task {info.task_id!r} expects "
+                f"[..., {layout.n_agents}, {layout.obs_dim}]"
+            )
+        vectorized = obs.ndim == 3
+        obs = obs.reshape(-1, layout.n_agents, layout.obs_dim)
+        mask = np.asarray(observation["action_mask"]).astype(bool).reshape(obs.shape[0], layout.n_agents, -1)
+        if mask.shape[-1] != layout.n_actions:
+            raise ValueError(
+                f"action_mask has {mask.shape[-1]} actions per agent, task {info.task_id!r} has {layout.n_actions}"
+            )
+        n = obs.shape[0]
+        hidden = self._hidden_from_state(state, n, layout.n_agents, episode_start)
+        z_used = self.task_z(info.task_id) if z is None else z
+        actions, hidden = self.policy.act(
+            th.as_tensor(obs, device=self.device),
+            th.as_tensor(mask, device=self.device),
+            layout,
+            self._z_tensor(z_used, n),
+            hidden,
+            epsilon=0.0 if deterministic else self.exploration_final_eps,
+            rng=self._rng,
+        )
+        next_state = hidden.view(n, layout.n_agents, -1).cpu().numpy()
+        return (actions if vectorized else actions[0]), next_state
+
+    def _hidden_from_state(
+        self, state: np.ndarray | None, n: int, n_agents: int, episode_start: np.ndarray | None
+    ) -> th.Tensor:
+        hidden_dim = self.policy.agent_net.hidden_dim
+        if state is None:
+            hidden = np.zeros((n, n_agents, hidden_dim), dtype=np.float32)
+        else:
+            hidden = np.array(state, dtype=np.float32).reshape(-1, n_agents, hidden_dim)
+            if hidden.shape[0] != n:
+                raise ValueError(f"state holds {hidden.shape[0]} GRU states but the observation {n} teams")
+        if episode_start is not None:
+            hidden[np.asarray(episode_start, dtype=bool).reshape(-1)] = 0.0
+        return th.as_tensor(hidden, device=self.device).reshape(1, n * n_agents, hidden_dim)
+
+    def evaluate(
+        self,
+        env: Any,
+        n_episodes: int = 32,
+        deterministic: bool = True,
+        task_id: str | None = None,
+        z: np.ndarray | None = None,
+        n_envs: int | None = None,
+        seed: int | None = None,
+    ) -> dict[str, Any]:
+        """Run ``n_episodes`` episodes of a task (or each of a list of tasks) with the policy.
+
+        :param env: a task (id, TeamEnv, ParallelEnv, VecEnv) or a list of them.
+        :param n_episodes: episodes per task.
+        :param deterministic: greedy actions (else epsilon-greedy with ``exploration_final_eps``).
+        :param task_id: registry entry to use (default: the env's own task id).
+        :param z: representation to feed instead of the registry's.
+        :param n_envs: parallel copies (default ``min(n_episodes, 8)``; ignored for a VecEnv).
+        :param seed: seed of the evaluation envs.
+        :return: ``{"success_rate", "mean_return", "std_return", "mean_length", "n_episodes"}``; for a list,
+            ``{"per_task": {id: that dict}, "success_rate", "mean_return", "mean_length"}`` (means over tasks).
+        """
+        if isinstance(env, (list, tuple)):
+            per_task = {}
+            for k, task in enumerate(env):
+                result = self.evaluate(task, n_episodes, deterministic, None, z, n_envs, None if seed is None else seed + k)
+                per_task[result.pop("task_id")] = result
+            keys = ("success_rate", "mean_return", "mean_length")
+            return {"per_task": per_task, **{k: float(np.mean([r[k] for r in per_task.values()])) for k in keys}}
+        owned = not isinstance(env, VecEnv)
+        vec_env = self._make_vec_env(env, n_envs=n_envs or min(n_episodes, 8), seed=seed)
+        try:
+            task_id = task_id or task_id_of(env, vec_env, default="")
+            if z is None:
+                self.get_task(task_id)
+            else:
+                task_id = task_id or None
+            returns, lengths, successes = self._run_episodes(vec_env, n_episodes, deterministic, task_id, z)
+        finally:
+            if owned:
+                vec_env.close()
+        return {
+            "task_id": task_id,
+            "success_rate": float(np.mean(successes)),
+            "mean_return": float(np.mean(returns)),
+            "std_return": float(np.std(returns)),
+            "mean_length": float(np.mean(lengths)),
+            "n_episodes": len(returns),
+        }
+
+    def _run_episodes(
+        self, vec_env: VecEnv, n_episodes: int, deterministic: bool, task_id: str | None, z: np.ndarray | None
+    ) -> tuple[list[float], list[int], list[float]]:
+        layout = task_layout(vec_env)
+        if task_id in self.task_registry:
+            layout.check_compatible(self.model_layout, name=f"task {task_id!r}", other_name="the model")
+        elif z is None:
+            raise KeyError(f"unknown task {task_id!r}; known tasks: {self.task_ids}: pass z= or register it")
+        else:
+            # evaluating an arbitrary env with a given z: register-free, layout from the env
+            self._check_layout(layout, task_id or "env")
+            task_id = None
+        n = vec_env.num_envs
+        targets = np.array([(n_episodes + i) // n for i in range(n)])
+        counts = np.zeros(n, dtype=int)
+        cur_ret, cur_len = np.zeros(n), np.zeros(n, dtype=int)
+        returns, lengths, successes = [], [], []
+        obs, state = vec_env.reset(), None
+        starts = np.ones(n, dtype=bool)
+        while (counts < targets).any():
+            actions, state = self._predict_layout(obs, state, starts, deterministic, layout, task_id, z)
+            obs, rewards, dones, infos = vec_env.step(actions)
+            cur_ret += rewards
+            cur_len += 1
+            starts = dones
+            for i in np.flatnonzero(dones):
+                if counts[i] < targets[i]:
+                    returns.append(float(cur_ret[i]))
+                    lengths.append(int(cur_len[i]))
+                    successes.append(float(infos[i].get("is_success", False)))
+                    counts[i] += 1
+                cur_ret[i], cur_len[i] = 0.0, 0
+        return returns, lengths, successes
+
+    def _predict_layout(
+        self,
+        obs: dict[str, np.ndarray],
+        state: np.ndarray | None,
+        starts: np.ndarray,
+        deterministic: bool,
+        layout: EntityLayout,
+        task_id: str | None,
+        z: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if task_id is not None:
+            return self.predict(obs, state, starts, deterministic, task_id=task_id, z=z)
+        # an env outside the registry: act with the given z and the env's own layout
+        n = obs["obs"].shape[0]
+        hidden = self._hidden_from_state(state, n, layout.n_agents, starts)
+        actions, hidden = self.policy.act(
+            th.as_tensor(obs["obs"], dtype=th.float32, device=self.device),
+            th.as_tensor(obs["action_mask"], device=self.device).bool(),
+            layout,
+            self._z_tensor(z, n),
+            hidden,
+            epsilon=0.0 if deterministic else self.exploration_final_eps,
+            rng=self._rng,
+        )
+        return actions, hidden.view(n, layout.n_agents, -1).cpu().numpy()
+
+    # -- environments, saving --------------------------------------------------------------------
+    def set_env(self, env: Any, force_reset: bool = True) -> None:
+        """Train on ``env`` (one task or a list) from now on; registered task ids keep their z."""
+        self._set_training_tasks(env)
+        if self.seed is not None:
+            for k, runner in enumerate(self._runners.values()):
+                runner.vec_env.seed(self.seed + 1000 * k)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_runners", "_rng"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer"], []
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfMATTAR],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: Any = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfMATTAR:
+        """Load a model; ``env`` (one task or a list, any team size of the family) makes it trainable again."""
+        model = super().load(
+            path, env=None, device=device, custom_objects=custom_objects, print_system_info=print_system_info, **kwargs
+        )
+        model._runners = {}
+        if env is not None:
+            model.set_env(env)
+        return model
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """Save every training task's episode buffer (one pickle: task id -> arrays, position)."""
+        payload = {k: {"data": r.buffer.data, "pos": r.buffer.pos, "full": r.buffer.full} for k, r in self._runners.items()}
+        save_to_pkl(path, payload, self.verbose)
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """Load buffers saved by :meth:`save_replay_buffer` into the training tasks with the same ids."""
+        payload = load_from_pkl(path, self.verbose)
+        for task_id, saved in payload.items():
+            if task_id not in self._runners:
+                warnings.warn(f"replay buffer of task {task_id!r} skipped: it is not a training task of this model")
+                continue
+            buffer = self._runners[task_id].buffer
+            for key, arr in saved["data"].items():
+                if buffer.data[key].shape != arr.shape:
+                    raise ValueError(
+                        f"replay buffer of task {task_id!r}: {key} has shape {arr.shape}, "
+                        f"this model's buffer {buffer.data[key].shape}"
+                    )
+                buffer.data[key][...] = arr
+            buffer.pos, buffer.full = saved["pos"], saved["full"]
+
+
+def _with_terminal_obs(
+    new_obs: dict[str, np.ndarray], infos: list[dict[str, Any]], done_idx: np.ndarray
+) -> dict[str, np.ndarray]:
+    """``new_obs`` with the rows of finished envs replaced by their ``terminal_observation``."""
+    if done_idx.size == 0:
+        return new_obs
+    out = {k: v.copy() for k, v in new_obs.items()}
+    for i in done_idx:
+        terminal = infos[i].get("terminal_observation")
+        if terminal is not None:
+            for key in out:
+                out[key][i] = terminal[key]
+    return out

@@ -1,0 +1,389 @@
+"""PINPolicy: MATTAR's population-invariant value-decomposition network (DESIGN.md section 3).
+
+Two parts, each with a target copy:
+
+- :class:`AgentNetwork`, shared by all agents. Own token -> query, other entity tokens -> keys and
+  values, ``h = softmax(q K^T / sqrt(d_k)) V``; ``[own embedding, h, z]`` into a GRU; basic-action Q
+  values from ``[GRU output, z]``; the Q value of "act on target j" from
+  ``[target token embedding, GRU output, z]``, so the number of actions follows the number of targets.
+- :class:`AttentionMixer`, monotonic (QMIX). Self-attention over the state's entity tokens pooled to
+  ``h_state``; hypernetworks from ``[h_state, z, agent i's state token]`` give agent i's non-negative
+  first-layer weights; ``[h_state, z]`` give the bias, the final weights and V(s). A layout without
+  per-agent state tokens falls back to the standard QMIX hypernetworks of the flat state.
+
+Every module reads tokens by entity *type*, so one set of weights serves every team size of a
+family. The networks work on whole sequences ``[B, T, n_agents, ...]`` at once: the GRU input does
+not depend on earlier outputs, so attention and heads are batched over all timesteps and the GRU
+runs as one ``nn.GRU`` call. Acting uses the same modules with ``T = 1``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import Schedule
+from torch import nn
+
+from sb3_mattar.common.layout import EntityGroup, EntityLayout
+
+# a large negative number instead of -inf: keeps softmax and argmax free of NaN when nothing is available
+_MASKED = -1e9
+
+
+def _key(name: str) -> str:
+    """A group name usable as an ``nn.ModuleDict`` key (no dots)."""
+    return re.sub(r"[^0-9A-Za-z_]", "_", name)
+
+
+class CondLinear(nn.Module):
+    """``Linear(concat(x_1, ..., x_k))`` computed as ``sum_i W_i x_i + b``.
+
+    The same function as concatenating, but each part is projected at its own size and the sum
+    broadcasts, so a part that is constant over time or agents (z per sequence, h_state per step)
+    is projected once instead of once per row. A part may be None (skipped, e.g. no z).
+
+    :param in_dims: sizes of the parts (0 for a part that is never given).
+    :param out_dim: output size.
+    """
+
+    def __init__(self, in_dims: list[int], out_dim: int) -> None:
+        super().__init__()
+        # the first part carries the bias; a size-0 part is a placeholder
+        self.parts = nn.ModuleList(
+            [nn.Linear(d, out_dim, bias=(i == 0)) if d else nn.Identity() for i, d in enumerate(in_dims)]
+        )
+        self.in_dims = in_dims
+
+    def forward(self, *xs: th.Tensor | None) -> th.Tensor:
+        out = None
+        for layer, dim, x in zip(self.parts, self.in_dims, xs, strict=True):
+            if dim and x is not None:
+                out = layer(x) if out is None else out + layer(x)
+        return out
+
+
+class CondMLP(nn.Module):
+    """Two-layer MLP on concatenated parts: ``Linear(ReLU(CondLinear(parts)))``."""
+
+    def __init__(self, in_dims: list[int], hidden: int, out_dim: int) -> None:
+        super().__init__()
+        self.inp = CondLinear(in_dims, hidden)
+        self.out = nn.Linear(hidden, out_dim)
+
+    def forward(self, *xs: th.Tensor | None) -> th.Tensor:
+        return self.out(th.relu(self.inp(*xs)))
+
+
+def _present(tokens: th.Tensor) -> th.Tensor:
+    """An entity is absent when its token is all zeros (DESIGN.md section 2)."""
+    return tokens.abs().sum(-1) > 0
+
+
+def attention_pool(query: th.Tensor, entities: th.Tensor, mask: th.Tensor, key: nn.Linear) -> th.Tensor:
+    """The attention-weighted sum of entity embeddings, ``sum_j softmax_j(q . W_k e_j / sqrt(d_k)) e_j``.
+
+    Scaled dot-product attention with linear keys and values, ``softmax(q K^T / sqrt(d_k)) V`` with
+    ``K = E W_k^T`` and ``V = E W_v^T``, equals ``W_v`` applied to this sum. Folding ``W_k`` into the
+    query and ``W_v`` after the sum projects one vector per query instead of one per entity, and
+    elementwise products replace tiny batched matmuls: several times faster on CPU, same function.
+    Absent entities get no weight; with none present the sum is zero.
+
+    :param query: ``[..., Q, d]`` (queries already projected by ``W_q``).
+    :param entities: ``[..., N, d]`` entity embeddings.
+    :param mask: ``[..., N]`` bool, True where the entity is present.
+    :param key: the key projection ``W_k`` (no bias).
+    :return: ``[..., Q, d]``
+    """
+    qk = query @ key.weight  # (W_k^T q) per query
+    scores = (qk.unsqueeze(-2) * entities.unsqueeze(-3)).sum(-1) / math.sqrt(query.shape[-1])
+    mask = mask.unsqueeze(-2)
+    weights = th.softmax(scores.masked_fill(~mask, _MASKED), dim=-1) * mask
+    return (weights.unsqueeze(-1) * entities.unsqueeze(-3)).sum(-2)
+
+
+class EntityEncoder(nn.Module):
+    """One linear + ReLU embedding per entity type; concatenates the groups of a task.
+
+    :param groups: the entity groups (only names and widths matter; counts come from each task).
+    :param embed_dim: embedding size.
+    """
+
+    def __init__(self, groups: tuple[EntityGroup, ...], embed_dim: int) -> None:
+        super().__init__()
+        self.embed = nn.ModuleDict({_key(g.name): nn.Sequential(nn.Linear(g.width, embed_dim), nn.ReLU()) for g in groups})
+        self.embed_dim = embed_dim
+
+    def forward(self, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> tuple[th.Tensor, th.Tensor]:
+        """Embed ``{group: [..., count, width]}`` -> ``([..., N, embed_dim], present [..., N])``."""
+        present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1)
+        embedded = th.cat([self.embed[_key(g.name)](tokens[g.name]) for g in groups], dim=-2)
+        return embedded, present
+
+
+class AgentNetwork(nn.Module):
+    """The agent Q-network shared by all agents (paper Figure 2c).
+
+    ``[own embedding, h, z]`` goes through a linear layer + ReLU (as pymarl's RNN agent) into the
+    GRU; the heads read ``[GRU output, z]`` (basic actions) and ``[target embedding, GRU output, z]``
+    (one Q value per target token).
+
+    :param layout: layout of one task of the family (token widths, action structure).
+    :param z_dim: task representation size, 0 for no z input.
+    :param embed_dim: entity embedding and attention size.
+    :param hidden_dim: GRU hidden size.
+    """
+
+    def __init__(self, layout: EntityLayout, z_dim: int, embed_dim: int = 64, hidden_dim: int = 64) -> None:
+        super().__init__()
+        self.z_dim, self.hidden_dim = z_dim, hidden_dim
+        self.own = nn.Sequential(nn.Linear(layout.own_width + layout.obs_global, embed_dim), nn.ReLU())
+        self.has_entities = len(layout.obs_groups) > 0
+        if self.has_entities:
+            self.entities = EntityEncoder(layout.obs_groups, embed_dim)
+            self.query = nn.Linear(embed_dim, embed_dim, bias=False)
+            self.key = nn.Linear(embed_dim, embed_dim, bias=False)
+            self.value = nn.Linear(embed_dim, embed_dim, bias=False)
+        self.gru_in = CondLinear([embed_dim, embed_dim, z_dim], hidden_dim)
+        self.gru = nn.GRU(hidden_dim, hidden_dim, batch_first=True)
+        self.basic_head = CondMLP([hidden_dim, z_dim], hidden_dim, layout.n_basic_actions)
+        self.target_group = layout.target_group
+        if self.target_group is not None:
+            self.target_head = CondMLP([embed_dim, hidden_dim, z_dim], hidden_dim, 1)
+
+    def initial_state(self, n: int) -> th.Tensor:
+        """GRU state of ``n`` agents at the start of an episode: ``[1, n, hidden_dim]``."""
+        return th.zeros(1, n, self.hidden_dim, device=self.gru.weight_hh_l0.device)
+
+    def forward(
+        self, obs: th.Tensor, layout: EntityLayout, z: th.Tensor | None, hidden: th.Tensor | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Q values of every action for a batch of sequences.
+
+        :param obs: ``[B, T, n_agents, obs_dim]``.
+        :param layout: the task's layout (how to split ``obs``).
+        :param z: ``[B, z_dim]`` task representation per sequence, or None without z.
+        :param hidden: GRU state ``[1, B * n_agents, hidden_dim]`` (zeros when None).
+        :return: ``(q [B, T, n_agents, n_actions], hidden [1, B * n_agents, hidden_dim])``
+        """
+        b, t, n, _ = obs.shape
+        own, groups, glob = layout.split_obs(obs)
+        e_own = self.own(th.cat([own, glob], dim=-1) if layout.obs_global else own)
+        if self.has_entities:
+            e_ent, present = self.entities(groups, layout.obs_groups)
+            pooled = attention_pool(self.query(e_own).unsqueeze(-2), e_ent, present, self.key).squeeze(-2)
+            h = self.value(pooled)
+        else:
+            h = th.zeros_like(e_own)
+        z_seq = z[:, None, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T and agents
+        x = th.relu(self.gru_in(e_own, h, z_seq))
+        # one nn.GRU call over the whole sequence: [B, T, n, H] -> [B * n, T, H]
+        x = x.transpose(1, 2).reshape(b * n, t, self.hidden_dim)
+        out, hidden = self.gru(x, hidden)
+        g = out.reshape(b, n, t, self.hidden_dim).transpose(1, 2)
+        q = self.basic_head(g, z_seq)
+        if self.target_group is not None and layout.n_targets > 0:
+            # the target tokens' embeddings are the ones the attention read
+            e_tgt = self.entities.embed[_key(self.target_group)](groups[self.target_group])
+            z_tgt = z_seq.unsqueeze(-2) if z_seq is not None else None
+            q_tgt = self.target_head(e_tgt, g.unsqueeze(-2), z_tgt).squeeze(-1)
+            q = th.cat([q, q_tgt], dim=-1)
+        return q, hidden
+
+
+class AttentionMixer(nn.Module):
+    """Monotonic mixer whose hypernetworks read attention-pooled state entity tokens (paper Figure 2a).
+
+    :param layout: layout of one task of the family.
+    :param z_dim: task representation size, 0 for no z input.
+    :param embed_dim: mixing hidden size (QMIX's ``mixing_embed_dim``).
+    :param hypernet_dim: hidden size of the hypernetworks and the state attention.
+    """
+
+    def __init__(self, layout: EntityLayout, z_dim: int, embed_dim: int = 32, hypernet_dim: int = 64) -> None:
+        super().__init__()
+        self.z_dim, self.embed_dim = z_dim, embed_dim
+        self.flat = layout.agent_state_group is None
+        if self.flat:
+            # standard QMIX: hypernetworks of the flat state; tied to the team size of the layout
+            cond = [layout.state_dim, z_dim]
+            self.hyper_w1 = CondMLP(cond, hypernet_dim, layout.n_agents * embed_dim)
+        else:
+            self.agent_group = layout.agent_state_group
+            self.entities = EntityEncoder(layout.state_groups, hypernet_dim)
+            self.state_global = layout.state_global
+            if layout.state_global:
+                self.global_token = nn.Sequential(nn.Linear(layout.state_global, hypernet_dim), nn.ReLU())
+            self.query = nn.Linear(hypernet_dim, hypernet_dim, bias=False)
+            self.key = nn.Linear(hypernet_dim, hypernet_dim, bias=False)
+            self.value = nn.Linear(hypernet_dim, hypernet_dim, bias=False)
+            cond = [hypernet_dim, z_dim]
+            # [h_state, z, agent i's state token] -> agent i's first-layer weights
+            self.hyper_w1 = CondMLP([*cond, hypernet_dim], hypernet_dim, embed_dim)
+        self.hyper_b1 = CondLinear(cond, embed_dim)
+        self.hyper_w2 = CondMLP(cond, hypernet_dim, embed_dim)
+        self.hyper_v = CondMLP(cond, embed_dim, 1)
+
+    def forward(self, agent_qs: th.Tensor, state: th.Tensor, layout: EntityLayout, z: th.Tensor | None) -> th.Tensor:
+        """Mix ``agent_qs [B, T, n]`` given ``state [B, T, S]`` into ``Q_tot [B, T]``."""
+        b, t, n = agent_qs.shape
+        z_seq = z[:, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T
+        if self.flat:
+            cond = state
+            w1 = self.hyper_w1(cond, z_seq).abs().view(b, t, n, self.embed_dim)
+        else:
+            cond, e_agents = self._state_embedding(state, layout)
+            z_agents = z_seq.unsqueeze(-2) if z_seq is not None else None
+            w1 = self.hyper_w1(cond.unsqueeze(-2), z_agents, e_agents).abs()
+        hidden = nn.functional.elu((agent_qs.unsqueeze(-1) * w1).sum(-2) + self.hyper_b1(cond, z_seq))
+        w2 = self.hyper_w2(cond, z_seq).abs()
+        return (hidden * w2).sum(-1) + self.hyper_v(cond, z_seq).squeeze(-1)
+
+    def _state_embedding(self, state: th.Tensor, layout: EntityLayout) -> tuple[th.Tensor, th.Tensor]:
+        """``(h_state [B, T, d], agent state token embeddings [B, T, n, d])``."""
+        groups, glob = layout.split_state(state)
+        e_ent, present = self.entities(groups, layout.state_groups)
+        if self.state_global:
+            e_ent = th.cat([e_ent, self.global_token(glob).unsqueeze(-2)], dim=-2)
+            present = th.cat([present, th.ones_like(present[..., :1])], dim=-1)
+        # self-attention over the state tokens, then the mean over present tokens; W_v commutes with both
+        attended = attention_pool(self.query(e_ent), e_ent, present, self.key)
+        weight = present.unsqueeze(-1).to(attended.dtype)
+        h_state = self.value((attended * weight).sum(-2) / weight.sum(-2).clamp(min=1.0))
+        # the agent group's tokens: their slice of the concatenated entity embeddings
+        start = 0
+        for g in layout.state_groups:
+            if g.name == self.agent_group:
+                break
+            start += g.count
+        return h_state, e_ent[..., start : start + layout.n_agents, :]
+
+
+class PINPolicy(BasePolicy):
+    """MATTAR's population-invariant network: agent network + attention QMIX mixer, with target copies.
+
+    The observation and action spaces are those of the first source task; the networks themselves
+    only depend on the entity *types* of ``layout`` and serve every task of the family.
+
+    :param observation_space: observation space of the first source task.
+    :param action_space: action space of the first source task.
+    :param lr_schedule: learning rate schedule.
+    :param layout: entity layout of a task of the family (or its ``to_dict()``).
+    :param task_rep_dim: size of the task representation z.
+    :param use_task_rep: False removes z from both networks (the paper's "w/o task rep." ablation).
+    :param embed_dim: entity embedding / attention size of the agent network.
+    :param hidden_dim: GRU hidden size.
+    :param mixing_embed_dim: mixer hidden size.
+    :param hypernet_dim: hidden size of the mixer's hypernetworks and state attention.
+    :param optimizer_class: optimizer (pymarl's QMIX uses RMSprop).
+    :param optimizer_kwargs: optimizer arguments other than the learning rate
+        (default for RMSprop: ``alpha=0.99, eps=1e-5`` as pymarl).
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        layout: EntityLayout | dict[str, Any] | None = None,
+        task_rep_dim: int = 32,
+        use_task_rep: bool = True,
+        embed_dim: int = 64,
+        hidden_dim: int = 64,
+        mixing_embed_dim: int = 32,
+        hypernet_dim: int = 64,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.RMSprop,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        if optimizer_kwargs is None and optimizer_class is th.optim.RMSprop:
+            optimizer_kwargs = {"alpha": 0.99, "eps": 1e-5}
+        super().__init__(observation_space, action_space, optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs)
+        if layout is None:
+            raise ValueError("PINPolicy needs the entity layout of the task family (layout=...)")
+        self.layout = layout if isinstance(layout, EntityLayout) else EntityLayout.from_dict(layout)
+        self.use_task_rep = use_task_rep
+        self.task_rep_dim = task_rep_dim
+        self.z_dim = task_rep_dim if use_task_rep else 0
+        self.net_kwargs = {
+            "embed_dim": embed_dim,
+            "hidden_dim": hidden_dim,
+            "mixing_embed_dim": mixing_embed_dim,
+            "hypernet_dim": hypernet_dim,
+        }
+        self.agent_net = AgentNetwork(self.layout, self.z_dim, embed_dim, hidden_dim)
+        self.mixer = AttentionMixer(self.layout, self.z_dim, mixing_embed_dim, hypernet_dim)
+        self.agent_net_target = copy.deepcopy(self.agent_net)
+        self.mixer_target = copy.deepcopy(self.mixer)
+        for module in (self.agent_net_target, self.mixer_target):
+            module.requires_grad_(False)
+        self.optimizer = self.optimizer_class(self.online_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def online_parameters(self) -> list[nn.Parameter]:
+        return [*self.agent_net.parameters(), *self.mixer.parameters()]
+
+    def update_target(self) -> None:
+        """Hard update of the target networks."""
+        self.agent_net_target.load_state_dict(self.agent_net.state_dict())
+        self.mixer_target.load_state_dict(self.mixer.state_dict())
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            layout=self.layout.to_dict(),
+            task_rep_dim=self.task_rep_dim,
+            use_task_rep=self.use_task_rep,
+            optimizer_class=self.optimizer_class,
+            optimizer_kwargs=self.optimizer_kwargs,
+            **self.net_kwargs,
+        )
+        return data
+
+    def initial_state(self, n_envs: int, n_agents: int) -> np.ndarray:
+        """GRU state at episode start, ``[n_envs, n_agents, hidden_dim]`` (numpy, for ``predict``)."""
+        return np.zeros((n_envs, n_agents, self.agent_net.hidden_dim), dtype=np.float32)
+
+    @th.no_grad()
+    def act(
+        self,
+        obs: th.Tensor,
+        avail: th.Tensor,
+        layout: EntityLayout,
+        z: th.Tensor | None,
+        hidden: th.Tensor,
+        epsilon: float = 0.0,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[np.ndarray, th.Tensor]:
+        """One step of ``n_envs`` teams: masked greedy actions, epsilon-greedy over available actions.
+
+        :param obs: ``[n_envs, n_agents, obs_dim]``.
+        :param avail: ``[n_envs, n_agents, n_actions]`` bool.
+        :param layout: the task's layout.
+        :param z: ``[n_envs, z_dim]`` or None.
+        :param hidden: ``[1, n_envs * n_agents, hidden_dim]``.
+        :param epsilon: probability of a uniformly random available action per agent.
+        :param rng: random generator for exploration (needed when ``epsilon > 0``).
+        :return: ``(actions [n_envs, n_agents] int64, next hidden)``
+        """
+        q, hidden = self.agent_net(obs.unsqueeze(1), layout, z, hidden)
+        q = q.squeeze(1).masked_fill(~avail, _MASKED)
+        actions = q.argmax(dim=-1).numpy()
+        if epsilon > 0.0:
+            assert rng is not None, "epsilon-greedy needs a random generator"
+            avail_np = avail.numpy()
+            # a uniform choice among available actions: argmax of uniform noise restricted to them
+            random_actions = np.where(avail_np, rng.random(avail_np.shape), -1.0).argmax(axis=-1)
+            explore = rng.random(actions.shape) < epsilon
+            actions = np.where(explore, random_actions, actions)
+        return actions, hidden
+
+    def forward(self, *args, **kwargs):  # pragma: no cover - acting goes through act() / MATTAR.predict
+        raise NotImplementedError("use PINPolicy.act() or MATTAR.predict()")
+
+    def _predict(self, observation: Any, deterministic: bool = False) -> th.Tensor:  # pragma: no cover
+        raise NotImplementedError("use MATTAR.predict(): it knows the task layout and z")
