@@ -94,9 +94,10 @@ def token_tables(grid_size: int, sight: int, scale: float) -> tuple[np.ndarray, 
 class GridCore(BatchedTaskCore):
     """Batched grid world: ``n_agents`` agents and ``n_landmarks`` fixed landmarks in B copies.
 
-    Entities live on cells ``row * grid_size + col``: ``agent_cells [B, N]`` and ``landmark_cells
-    [B, L]``; moves, distances and coordinates are table look-ups (:func:`grid_tables`), so a step
-    is a handful of numpy calls whatever B and N. ``pos [B, N, 2]`` and ``landmarks [B, L, 2]``
+    Entities live on cells ``row * grid_size + col``: ``cells [B, N + L]``, agents first
+    (``agent_cells`` and ``landmark_cells`` are views); moves, distances and tokens are table
+    look-ups (:func:`grid_tables`, :func:`token_tables`) over the index of every (agent, seen
+    entity) pair, so a step is a handful of numpy calls whatever B and N. ``pos [B, N, 2]`` and ``landmarks [B, L, 2]``
     give ``(row, col)`` views. Subclasses choose how moves resolve (:meth:`_resolve_moves`), what
     success is (:meth:`_success`), the reward (:meth:`_reward`) and where entities start (:meth:`_spawn`).
 
@@ -135,13 +136,37 @@ class GridCore(BatchedTaskCore):
         self.n_actions = N_BASIC_ACTIONS
         self.layout = self._make_layout()
         self._row, self._col, self._next_cell, self._dist = grid_tables(self.grid_size)
+        self._dist_flat = self._dist.reshape(-1)
+        self._next_flat = self._next_cell.reshape(-1)
+        # available actions by cell: those that lead to another cell, and the no-op
+        self._mask_table = (self._next_cell != np.arange(self.grid_size**2)[:, None]).astype(np.int8)
+        self._mask_table[:, 0] = 1
         n = self.n_agents
         # entity seen by agent i in token slot j: the other agents in index order, then the landmarks
         others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int64).reshape(n, n - 1)
         self._seen_idx = np.concatenate([others, np.tile(np.arange(n, n + self.n_landmarks), (n, 1))], axis=1)
         self._own_token, self._seen_token = token_tables(self.grid_size, self.sight, 1.0 / self.pos_scale)
-        self.agent_cells = np.zeros((self.n_envs, n), dtype=np.int64)
-        self.landmark_cells = np.zeros((self.n_envs, self.n_landmarks), dtype=np.int64)
+        self.cells = np.zeros((self.n_envs, n + self.n_landmarks), dtype=np.int64)
+        self._update_pairs()
+
+    @property
+    def agent_cells(self) -> np.ndarray:
+        """Cells of the agents ``[B, N]`` (a view into ``cells``)."""
+        return self.cells[:, : self.n_agents]
+
+    @property
+    def landmark_cells(self) -> np.ndarray:
+        """Cells of the landmarks ``[B, L]`` (a view into ``cells``)."""
+        return self.cells[:, self.n_agents :]
+
+    def _update_pairs(self) -> None:
+        """Index every (agent, seen entity) pair, ``[B, N, N-1+L]``; call whenever ``cells`` change."""
+        self._pairs = self.cells.take(self._seen_idx, axis=1)
+        self._pairs += self.agent_cells[:, :, None] * self.grid_size**2
+
+    def _landmark_dist(self) -> np.ndarray:
+        """Chebyshev distance of every agent to every landmark, ``[B, N, L]``."""
+        return self._dist_flat.take(self._pairs[:, :, self.n_agents - 1 :])
 
     @property
     def pos(self) -> np.ndarray:
@@ -186,6 +211,7 @@ class GridCore(BatchedTaskCore):
             self.set_positions(options.get("agents"), options.get("landmarks"), index=i)
             return
         self.agent_cells[i], self.landmark_cells[i] = self._spawn(rng)
+        self._update_pairs()
 
     def _spawn(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Agents on distinct random cells; landmarks on distinct cells out of every agent's reach."""
@@ -214,12 +240,15 @@ class GridCore(BatchedTaskCore):
                 size = self.grid_size
                 raise ValueError(f"{name} positions must be cells of the {size}x{size} grid, got {value.tolist()}")
             target[index] = value[:, 0] * self.grid_size + value[:, 1]
+        self._update_pairs()
 
     # -- dynamics -------------------------------------------------------------------------------
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         actions = np.asarray(actions, dtype=np.int64).reshape(self.n_envs, self.n_agents)
         # off-grid moves lead back to the same cell, i.e. a no-op
-        self.agent_cells = self._resolve_moves(self.agent_cells, self._next_cell[self.agent_cells, actions])
+        agents = self.agent_cells
+        agents[:] = self._resolve_moves(agents, self._next_flat.take(agents * N_BASIC_ACTIONS + actions))
+        self._update_pairs()
         self.t += 1
         success = self._success()
         reward = self._reward(success)
@@ -232,7 +261,7 @@ class GridCore(BatchedTaskCore):
 
     def _reach_matrix(self) -> np.ndarray:
         """``[B, N, L]``: agent i is within reach of landmark l."""
-        return self._dist[self.agent_cells[:, :, None], self.landmark_cells[:, None, :]] <= self.reach
+        return self._landmark_dist() <= self.reach
 
     def _success(self) -> np.ndarray:
         raise NotImplementedError
@@ -243,25 +272,20 @@ class GridCore(BatchedTaskCore):
     # -- views ----------------------------------------------------------------------------------
     def obs(self) -> np.ndarray:
         b, n = self.n_envs, self.n_agents
-        agents = self.agent_cells
-        # every other entity seen from each agent, [B, N, N-1+L], as a pair index into the token table
-        seen = np.concatenate([agents, self.landmark_cells], axis=1)[:, self._seen_idx]
-        seen += agents[:, :, None] * self.grid_size**2
-        return np.concatenate([self._own_token[agents], self._seen_token[seen].reshape(b, n, -1)], axis=-1)
+        # np.take: much faster than fancy indexing on these small arrays
+        own = self._own_token.take(self.agent_cells, axis=0)
+        seen = self._seen_token.take(self._pairs, axis=0).reshape(b, n, -1)
+        return np.concatenate([own, seen], axis=-1)
 
     def state(self) -> np.ndarray:
-        cells = np.concatenate([self.agent_cells, self.landmark_cells], axis=1)
-        out = self._own_token[cells]  # [B, N+L, 3], a fresh array
+        out = self._own_token.take(self.cells, axis=0)  # [B, N+L, 3], a fresh array
         if self.hide_unseen_in_state:
-            seen = (self._dist[self.agent_cells[:, :, None], self.landmark_cells[:, None, :]] <= self.sight).any(1)
+            seen = (self._landmark_dist() <= self.sight).any(1)
             out[:, self.n_agents :] *= seen[..., None]
         return out.reshape(self.n_envs, -1)
 
     def action_mask(self) -> np.ndarray:
-        # an action is available where it leads to another cell (the no-op always)
-        mask = (self._next_cell[self.agent_cells] != self.agent_cells[..., None]).view(np.int8)
-        mask[..., 0] = 1
-        return mask
+        return self._mask_table.take(self.agent_cells, axis=0)
 
 
 class SpreadCore(GridCore):
@@ -284,14 +308,17 @@ class SpreadCore(GridCore):
     def __init__(self, n_agents: int, n_envs: int = 1, task_id: str | None = None, **kwargs: Any) -> None:
         kwargs.setdefault("n_landmarks", n_agents)
         super().__init__(n_agents=n_agents, n_envs=n_envs, task_id=task_id, **kwargs)
-        self._others = ~np.eye(self.n_agents, dtype=bool)
 
     def _resolve_moves(self, cur: np.ndarray, target: np.ndarray) -> np.ndarray:
-        tgt = target
-        swap = (tgt[:, :, None] == cur[:, None, :]) & (cur[:, :, None] == tgt[:, None, :]) & self._others
-        tgt = np.where(swap.any(-1), cur, tgt)
+        moving = target != cur
+        if not moving.any():
+            return target
+        into = target[:, :, None] == cur[:, None, :]  # [B, i, j]: i moves into j's cell
+        swap = (into & into.transpose(0, 2, 1)).any(-1) & moving
+        tgt = np.where(swap, cur, target)
         for _ in range(self.n_agents):
-            clash = ((tgt[:, :, None] == tgt[:, None, :]) & self._others).any(-1) & (tgt != cur)
+            # a move into a cell that another agent also ends up in (the count includes oneself)
+            clash = ((tgt[:, :, None] == tgt[:, None, :]).sum(-1) > 1) & (tgt != cur)
             if not clash.any():
                 break
             tgt = np.where(clash, cur, tgt)

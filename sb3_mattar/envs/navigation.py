@@ -87,7 +87,7 @@ class NavigationCore(GridCore):
         return self._reach_matrix().all(axis=(1, 2))
 
     def _reward(self, success: np.ndarray) -> np.ndarray:
-        dist = self._dist[self.agent_cells, self.landmark_cells].mean(-1)  # the one goal broadcasts over agents
+        dist = self._landmark_dist()[..., 0].mean(-1)
         return (self.success_bonus * success - dist / self.grid_size).astype(np.float32)
 
 
