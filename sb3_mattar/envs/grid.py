@@ -97,9 +97,10 @@ class GridCore(BatchedTaskCore):
     Entities live on cells ``row * grid_size + col``: ``cells [B, N + L]``, agents first
     (``agent_cells`` and ``landmark_cells`` are views); moves, distances and tokens are table
     look-ups (:func:`grid_tables`, :func:`token_tables`) over the index of every (agent, seen
-    entity) pair, so a step is a handful of numpy calls whatever B and N. ``pos [B, N, 2]`` and ``landmarks [B, L, 2]``
-    give ``(row, col)`` views. Subclasses choose how moves resolve (:meth:`_resolve_moves`), what
-    success is (:meth:`_success`), the reward (:meth:`_reward`) and where entities start (:meth:`_spawn`).
+    entity) pair, so a step is a handful of numpy calls whatever B and N. ``pos [B, N, 2]`` and
+    ``landmarks [B, L, 2]`` are ``(row, col)`` copies. Subclasses choose how moves resolve
+    (:meth:`_resolve_moves`), what success is (:meth:`_success`), the reward (:meth:`_reward`) and
+    where entities start (:meth:`_spawn`).
 
     :param n_agents: number of agents N.
     :param n_landmarks: number of landmarks L.
