@@ -95,7 +95,7 @@ class TeamEnv(gym.Env):
         self.n_actions = self._discrete_actions()
         self._own_limit = episode_limit is not None
         self.episode_limit = int(episode_limit) if episode_limit is not None else self._find_episode_limit()
-        self.task_id = task_id or getattr(parallel_env, "task_id", None) or parallel_env.metadata.get("name")
+        self.task_id = task_id or getattr(parallel_env, "task_id", None) or getattr(parallel_env, "metadata", {}).get("name")
         obs_dim = self._declared_obs_dim()
         state_dim = self._declared_state_dim()
         self.layout = self._resolve_layout(layout, obs_dim, state_dim)
