@@ -10,6 +10,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 import sb3_mattar  # noqa: F401
+from sb3_mattar.common.layout import EntityLayout
 from sb3_mattar.common.team_env import TaskContractError, TeamEnv
 from sb3_mattar.common.vec_env import TeamVecEnv, get_layout, make_team_vec_env
 from sb3_mattar.envs import make_parallel_env
@@ -144,3 +145,30 @@ def test_sb3_make_vec_env_on_our_ids():
     vec = make_vec_env("mattar/Spread-4-v0", n_envs=2, seed=0)
     assert get_layout(vec).n_agents == 4
     assert vec.reset()["obs"].shape == (2, 4, get_layout(vec).obs_dim)
+
+
+def test_get_layout_on_envs_and_fallback():
+    env = gym.make("mattar/Gather-6-v0")
+    assert get_layout(env) == get_layout(env.parallel_env) == env.layout
+    plain = DummyVecEnv([lambda: PlainTeamSpaces()])
+    with pytest.warns(UserWarning, match="cannot transfer across team sizes"):
+        layout = get_layout(plain)
+    assert (layout.n_agents, layout.own_width, layout.state_global, layout.n_actions) == (2, 3, 4, 5)
+    with pytest.raises(TypeError, match="cannot find an entity layout on DummyVecEnv"):
+        get_layout(make_vec_env("CartPole-v1"))
+
+
+class PlainTeamSpaces(gym.Env):
+    """A gymnasium env with team spaces but no layout attribute."""
+
+    def __init__(self) -> None:
+        from sb3_mattar.common.team_env import team_spaces
+
+        self.observation_space, self.action_space = team_spaces(EntityLayout.flat(2, 3, 4, 5))
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}

@@ -12,6 +12,7 @@ an episode ``infos[i]["is_success"]`` and ``infos[i]["episode"] = {"r", "l", "t"
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -265,11 +266,34 @@ def make_team_vec_env(
 
 
 def get_layout(env: Any) -> EntityLayout:
-    """The entity layout of a VecEnv (all its copies share one), a TeamEnv or a task ParallelEnv."""
+    """The entity layout of a VecEnv (all its copies share one), a TeamEnv or a task ParallelEnv.
+
+    A VecEnv with TeamEnv spaces whose envs declare no layout gets the flat fallback (one own
+    token per observation) with a warning, as :class:`TeamEnv` does.
+    """
     if isinstance(env, VecEnv):
-        return env.get_attr("layout", indices=[0])[0]
+        try:
+            layout = env.get_attr("layout", indices=[0])[0]
+        except AttributeError:
+            layout = None
+        if isinstance(layout, dict):
+            layout = EntityLayout.from_dict(layout)
+        if isinstance(layout, EntityLayout):
+            return layout
+        if is_team_space(env.observation_space, env.action_space):
+            warnings.warn(
+                f"the envs of {type(env).__name__} declare no entity layout: each agent's observation is read as one own "
+                "token (EntityLayout.flat), so this task cannot transfer across team sizes",
+                UserWarning,
+                stacklevel=2,
+            )
+            obs, mask = env.observation_space["obs"], env.observation_space["action_mask"]
+            return EntityLayout.flat(obs.shape[0], obs.shape[1], env.observation_space["state"].shape[0], mask.shape[1])
     for candidate in (env, getattr(env, "unwrapped", None)):
         layout = getattr(candidate, "layout", None)
         if isinstance(layout, EntityLayout):
             return layout
-    raise TypeError(f"cannot find an entity layout on {type(env).__name__}: expected a VecEnv, TeamEnv or task ParallelEnv")
+    raise TypeError(
+        f"cannot find an entity layout on {type(env).__name__}: expected a VecEnv with TeamEnv spaces, a TeamEnv or a "
+        "task ParallelEnv"
+    )
