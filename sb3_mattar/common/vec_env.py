@@ -229,6 +229,8 @@ def make_team_vec_env(
     :param vec_env_cls: VecEnv class for non-batched paths (``DummyVecEnv`` by default).
     :param env_kwargs: keyword arguments of the env (with an id).
     """
+    if vec_env_cls is TeamVecEnv:
+        vec_env_cls = None  # asking for the batched env by name
     if isinstance(env, VecEnv):
         if not is_team_space(env.observation_space, env.action_space):
             raise TypeError(

@@ -337,7 +337,8 @@ class SpreadCore(GridCore):
 class GatherCore(GridCore):
     """Gather: N agents must all be within reach of one landmark (batched core of :class:`GatherEnv`).
 
-    Agents may share cells. Success: every agent is within reach (Chebyshev <= ``reach``) of the landmark.
+    Agents may share cells. Success: every agent is within reach (Chebyshev <= ``reach``) of the
+    landmark. As in Spread, agents start on distinct cells and the landmark out of every agent's reach.
     """
 
     def __init__(self, n_agents: int, n_envs: int = 1, task_id: str | None = None, **kwargs: Any) -> None:
