@@ -24,15 +24,16 @@ class MockTeamEnv(gym.Env):
     enemy j (available when it is alive and at most one cell away), each kill pays 1.
 
     :param n_agents: agents (and landmarks).
-    :param size: grid side.
+    :param size: grid side (default: 3, or larger when the entities need room).
     :param episode_limit: time limit (truncation).
     :param n_enemies: enemies (action targets).
     :param task_id: the task's id.
     """
 
     def __init__(
-        self, n_agents: int = 2, size: int = 3, episode_limit: int = 10, n_enemies: int = 0, task_id: str | None = None
+        self, n_agents: int = 2, size: int | None = None, episode_limit: int = 10, n_enemies: int = 0, task_id: str | None = None
     ):
+        size = size or max(3, int(np.ceil(np.sqrt(2 * n_agents + n_enemies))) + 1)
         self.n_agents, self.size, self.episode_limit, self.n_enemies = n_agents, size, episode_limit, n_enemies
         self.task_id = task_id or f"mock/Spread-{n_agents}-{n_enemies}"
         obs_groups = [EntityGroup("ally", n_agents - 1, 2), EntityGroup("landmark", n_agents, 2)]

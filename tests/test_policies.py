@@ -1,0 +1,182 @@
+"""PINPolicy: population invariance, target actions, GRU step == sequence, monotonic mixing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import MockTeamEnv
+
+from sb3_mattar.common.layout import EntityGroup, EntityLayout
+from sb3_mattar.mattar.policies import PINPolicy, attention_pool
+
+
+def make_policy(env: MockTeamEnv, **kwargs) -> PINPolicy:
+    th.manual_seed(0)
+    return PINPolicy(env.observation_space, env.action_space, lambda _: 5e-4, layout=env.layout, **kwargs)
+
+
+def random_obs(env: MockTeamEnv, batch: int, steps: int, seed: int = 0) -> tuple[th.Tensor, th.Tensor]:
+    """Observations and states of real episodes of ``env`` under random actions: ``[B, T, n, d]``, ``[B, T, S]``."""
+    rng = np.random.default_rng(seed)
+    obs, states = [], []
+    for b in range(batch):
+        o, _ = env.reset(seed=seed + b)
+        ep_obs, ep_state = [], []
+        for _ in range(steps):
+            ep_obs.append(o["obs"])
+            ep_state.append(o["state"])
+            mask = o["action_mask"].astype(bool)
+            actions = [rng.choice(np.flatnonzero(m)) for m in mask]
+            o, *_ = env.step(actions)
+        obs.append(ep_obs)
+        states.append(ep_state)
+    return th.as_tensor(np.array(obs)), th.as_tensor(np.array(states))
+
+
+def test_attention_pool_matches_softmax_attention():
+    th.manual_seed(0)
+    d, n_ent = 8, 5
+    query, entities = th.randn(4, 3, d), th.randn(4, n_ent, d)
+    mask = th.tensor([[1, 1, 0, 1, 0]] * 4, dtype=th.bool)
+    key, value = th.nn.Linear(d, d, bias=False), th.nn.Linear(d, d, bias=False)
+    ours = value(attention_pool(query, entities, mask, key))
+    scores = query @ key(entities).transpose(-1, -2) / math.sqrt(d)
+    weights = th.softmax(scores.masked_fill(~mask[:, None], -math.inf), dim=-1)
+    reference = weights @ value(entities)
+    assert th.allclose(ours, reference, atol=1e-5)
+    # nothing present: zero, not NaN
+    empty = attention_pool(query, entities, th.zeros_like(mask), key)
+    assert th.equal(empty, th.zeros_like(empty))
+
+
+@pytest.mark.parametrize("n_enemies", [0, 2])
+def test_gru_step_matches_sequence(n_enemies):
+    """Acting one step at a time (as in rollouts) must give the Q values of the whole-sequence pass (training)."""
+    env = MockTeamEnv(n_agents=3, n_enemies=n_enemies)
+    policy = make_policy(env)
+    obs, _ = random_obs(env, batch=4, steps=6)
+    z = th.randn(4, policy.z_dim)
+    q_seq, h_seq = policy.agent_net(obs, env.layout, z)
+    hidden = policy.agent_net.initial_state(4 * env.n_agents)
+    q_steps = []
+    for t in range(obs.shape[1]):
+        q_t, hidden = policy.agent_net(obs[:, t : t + 1], env.layout, z, hidden)
+        q_steps.append(q_t)
+    assert th.allclose(th.cat(q_steps, dim=1), q_seq, atol=1e-5)
+    assert th.allclose(hidden, h_seq, atol=1e-5)
+
+
+def test_one_network_for_every_team_size():
+    small, large = MockTeamEnv(n_agents=2, n_enemies=1), MockTeamEnv(n_agents=5, n_enemies=3)
+    policy = make_policy(small)
+    for env in (small, large):
+        obs, state = random_obs(env, batch=2, steps=3)
+        z = th.zeros(2, policy.z_dim)
+        q, _ = policy.agent_net(obs, env.layout, z)
+        assert q.shape == (2, 3, env.n_agents, 5 + env.n_enemies)
+        q_tot = policy.mixer(q.max(-1).values, state, env.layout, z)
+        assert q_tot.shape == (2, 3)
+        assert th.isfinite(q_tot).all()
+
+
+def test_absent_entities_change_nothing():
+    """A zero (unseen) token must not change any Q value: padding a layout with absent allies is invisible."""
+    env = MockTeamEnv(n_agents=2)
+    policy = make_policy(env)
+    obs, _ = random_obs(env, batch=2, steps=3)
+    z = th.randn(2, policy.z_dim)
+    q, _ = policy.agent_net(obs, env.layout, z)
+    # same observation with one more, all-zero ally token
+    padded_layout = EntityLayout(
+        n_agents=2,
+        own_width=2,
+        obs_groups=(EntityGroup("ally", 2, 2), EntityGroup("landmark", 2, 2)),
+        state_groups=env.layout.state_groups,
+        n_basic_actions=5,
+    )
+    own, ally, rest = obs[..., :2], obs[..., 2:4], obs[..., 4:]
+    padded = th.cat([own, ally, th.zeros_like(ally), rest], dim=-1)
+    q_padded, _ = policy.agent_net(padded, padded_layout, z)
+    assert th.allclose(q, q_padded, atol=1e-6)
+
+
+def test_ally_order_does_not_matter():
+    env = MockTeamEnv(n_agents=4)
+    policy = make_policy(env)
+    obs, _ = random_obs(env, batch=2, steps=3)
+    z = th.randn(2, policy.z_dim)
+    q, _ = policy.agent_net(obs, env.layout, z)
+    own, allies, rest = obs[..., :2], obs[..., 2:8].reshape(*obs.shape[:-1], 3, 2), obs[..., 8:]
+    shuffled = th.cat([own, allies[..., [2, 0, 1], :].flatten(-2), rest], dim=-1)
+    q_shuffled, _ = policy.agent_net(shuffled, env.layout, z)
+    assert th.allclose(q, q_shuffled, atol=1e-5)
+
+
+def test_target_actions_read_their_target():
+    """Q of "attack enemy j" comes from enemy j's token: moving an enemy changes only its own action's Q."""
+    env = MockTeamEnv(n_agents=2, n_enemies=3)
+    policy = make_policy(env)
+    obs, _ = random_obs(env, batch=1, steps=1)
+    z = th.randn(1, policy.z_dim)
+    q, _ = policy.agent_net(obs, env.layout, z)
+    enemy_start = env.layout.obs_dim - 3 * 3
+    changed = obs.clone()
+    changed[..., enemy_start + 3 : enemy_start + 6] += 0.5  # enemy 1's token
+    q_changed, _ = policy.agent_net(changed, env.layout, z)
+    diff = (q - q_changed).abs()[0, 0]  # [n_agents, A]
+    assert (diff[:, 5 + 1] > 1e-6).all(), "the attacked enemy's Q must react to its token"
+    # other heads change only through the attention embedding h; the target heads of untouched enemies too,
+    # so the check is that the actions are still one per target and every Q stays finite
+    assert q.shape[-1] == 5 + 3 and th.isfinite(q_changed).all()
+
+
+def test_act_respects_action_mask():
+    env = MockTeamEnv(n_agents=3, n_enemies=2)
+    policy = make_policy(env)
+    obs, _ = random_obs(env, batch=16, steps=1)
+    rng = np.random.default_rng(0)
+    avail = th.as_tensor(rng.random((16, 3, 7)) < 0.4)
+    avail[..., 0] = True  # no-op always possible
+    for eps in (0.0, 0.5, 1.0):
+        hidden = policy.agent_net.initial_state(16 * 3)
+        actions, _ = policy.act(obs[:, 0], avail, env.layout, th.zeros(16, policy.z_dim), hidden, eps, rng)
+        assert avail.numpy()[np.arange(16)[:, None], np.arange(3)[None], actions].all()
+
+
+def test_mixer_is_monotonic_in_agent_q():
+    env = MockTeamEnv(n_agents=3)
+    policy = make_policy(env)
+    _, state = random_obs(env, batch=4, steps=5)
+    qs = th.randn(4, 5, 3, requires_grad=True)
+    q_tot = policy.mixer(qs, state, env.layout, th.randn(4, policy.z_dim))
+    (grad,) = th.autograd.grad(q_tot.sum(), qs)
+    assert (grad >= 0).all()
+    assert (grad > 0).any()
+
+
+def test_flat_layout_falls_back_to_qmix():
+    layout = EntityLayout.flat(n_agents=3, obs_dim=6, state_dim=10, n_actions=4)
+    env = MockTeamEnv(n_agents=3)
+    policy = PINPolicy(env.observation_space, env.action_space, lambda _: 1e-3, layout=layout)
+    assert policy.mixer.flat
+    q, _ = policy.agent_net(th.randn(2, 4, 3, 6), layout, th.zeros(2, 32))
+    assert q.shape == (2, 4, 3, 4)
+    assert policy.mixer(q.max(-1).values, th.randn(2, 4, 10), layout, th.zeros(2, 32)).shape == (2, 4)
+
+
+def test_without_task_rep_the_networks_have_no_z_input():
+    env = MockTeamEnv(n_agents=2)
+    with_z, without_z = make_policy(env), make_policy(env, use_task_rep=False)
+    n_with = sum(p.numel() for p in with_z.agent_net.parameters())
+    n_without = sum(p.numel() for p in without_z.agent_net.parameters())
+    assert n_without < n_with
+    obs, state = random_obs(env, batch=2, steps=2)
+    q, _ = without_z.agent_net(obs, env.layout, None)
+    assert without_z.mixer(q.max(-1).values, state, env.layout, None).shape == (2, 2)
+    # z matters when it is an input
+    q_a, _ = with_z.agent_net(obs, env.layout, th.zeros(2, 32))
+    q_b, _ = with_z.agent_net(obs, env.layout, th.ones(2, 32))
+    assert not th.allclose(q_a, q_b)

@@ -1,0 +1,211 @@
+"""MATTAR runs on every shipped family, with SB3's callbacks, logger and evaluation; bad input is refused clearly."""
+
+from __future__ import annotations
+
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from conftest import MockTeamEnv, make_mock_vec_env
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import KVWriter, Logger
+
+from sb3_mattar import MATTAR, LayoutError
+from sb3_mattar.common.vec_env import make_team_vec_env
+
+# small and fast: a few hundred steps, tiny batches
+FAST = {"n_envs": 2, "batch_size": 4, "buffer_size": 50, "target_update_interval": 10, "seed": 0}
+
+
+class RecordingWriter(KVWriter):
+    """Keeps every key the logger dumps."""
+
+    def __init__(self) -> None:
+        self.keys: set[str] = set()
+        self.values: list[dict] = []
+
+    def write(self, key_values, key_excluded, step=0) -> None:
+        self.keys.update(key_values)
+        self.values.append(dict(key_values))
+
+
+def recording_logger() -> tuple[Logger, RecordingWriter]:
+    writer = RecordingWriter()
+    return Logger(folder=None, output_formats=[writer]), writer
+
+
+@pytest.mark.parametrize(
+    "env_id",
+    ["mattar/Spread-2-v0", "mattar/Gather-3-v0", "mattar/Navigation-0-v0", "mattar/MPESpread-3-v0"],
+)
+def test_runs_on_every_family(env_id):
+    model = MATTAR("PINPolicy", env_id, **FAST)
+    logger, writer = recording_logger()
+    model.set_logger(logger)
+    model.learn(300, log_interval=1)
+    assert model.num_timesteps >= 300
+    assert model._n_updates > 0
+    for key in ("rollout/ep_rew_mean", "train/loss", "train/q_taken_mean", "train/epsilon", "time/fps"):
+        assert key in writer.keys, key
+    assert np.isfinite([v["train/loss"] for v in writer.values if "train/loss" in v]).all()
+
+
+def test_runs_with_target_actions():
+    model = MATTAR("PINPolicy", make_mock_vec_env(2, n_agents=3, n_enemies=2), **FAST)
+    model.learn(200)
+    assert model._n_updates > 0
+    obs = model.get_task_env(model.task_ids[0]).reset()
+    actions, _ = model.predict(obs, deterministic=False)
+    assert obs["action_mask"][np.arange(2)[:, None], np.arange(3)[None], actions].all()
+
+
+def test_multi_task_round_robin_and_per_task_logs():
+    model = MATTAR("PINPolicy", ["mattar/Spread-2-v0", "mattar/Spread-3-v0"], **FAST)
+    logger, writer = recording_logger()
+    model.set_logger(logger)
+    model.learn(600, log_interval=2)
+    buffers = [model.get_task_buffer(t) for t in model.training_task_ids]
+    assert all(len(b) > 0 for b in buffers)
+    assert "rollout/success_rate" in writer.keys
+    assert {"rollout/success_rate_Spread-2-v0", "rollout/success_rate_Spread-3-v0"} <= writer.keys
+    z2, z3 = (model.get_task(t).z for t in model.training_task_ids)
+    assert abs(float(z2 @ z3)) < 1e-5 and abs(float(z2 @ z2) - 1) < 1e-5
+
+
+def test_two_navigation_sources_and_evaluate():
+    model = MATTAR("PINPolicy", ["mattar/Navigation-0-v0", "mattar/Navigation-4-v0"], **FAST)
+    model.learn(200)
+    result = model.evaluate(["mattar/Navigation-0-v0", "mattar/Navigation-4-v0"], n_episodes=4)
+    assert set(result["per_task"]) == {"mattar/Navigation-0-v0", "mattar/Navigation-4-v0"}
+    for r in result["per_task"].values():
+        assert r["n_episodes"] == 4 and 0.0 <= r["success_rate"] <= 1.0 and 1 <= r["mean_length"] <= 30
+    # the same observation shape fits both tasks: predict needs to be told which one
+    obs = make_team_vec_env("mattar/Navigation-0-v0", n_envs=1).reset()
+    model.current_task = None
+    with pytest.raises(ValueError, match="fits several tasks"):
+        model.predict(obs)
+    actions_0, _ = model.predict(obs, task_id="mattar/Navigation-0-v0", deterministic=True)
+    assert actions_0.shape == (1, 2)
+
+
+def test_callbacks_checkpoint_eval_stop_and_progress_bar(tmp_path):
+    class StopAt(BaseCallback):
+        def _on_step(self) -> bool:
+            return self.num_timesteps < 120
+
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **FAST)
+    eval_env = make_team_vec_env("mattar/Spread-2-v0", n_envs=1, seed=1)
+    eval_cb = EvalCallback(eval_env, n_eval_episodes=2, eval_freq=40, log_path=str(tmp_path / "eval"), warn=False)
+    checkpoint = CheckpointCallback(save_freq=50, save_path=str(tmp_path / "ckpt"), name_prefix="mattar")
+    model.learn(1000, callback=[checkpoint, eval_cb, StopAt()], progress_bar=True)
+    assert 120 <= model.num_timesteps < 200
+    assert len(os.listdir(tmp_path / "ckpt")) >= 1
+    assert eval_cb.evaluations_results, "EvalCallback did not evaluate"
+    assert MATTAR.load(str(tmp_path / "ckpt" / sorted(os.listdir(tmp_path / "ckpt"))[0])).task_ids == model.task_ids
+
+
+def test_tensorboard_log(tmp_path):
+    pytest.importorskip("tensorboard")
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", tensorboard_log=str(tmp_path), **FAST)
+    model.learn(150, tb_log_name="run", log_interval=1)
+    run_dirs = os.listdir(tmp_path)
+    assert run_dirs and any(f.startswith("events.out") for f in os.listdir(tmp_path / run_dirs[0]))
+
+
+def test_evaluate_policy_and_predict_single_observation():
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **FAST)
+    eval_env = make_team_vec_env("mattar/Spread-2-v0", n_envs=2, seed=3)
+    mean, std = evaluate_policy(model, eval_env, n_eval_episodes=4)
+    assert np.isfinite(mean) and std >= 0
+    single = MockTeamEnv(n_agents=2)
+    model2 = MATTAR("PINPolicy", make_mock_vec_env(1, n_agents=2), **FAST)
+    obs, _ = single.reset(seed=0)
+    action, state = model2.predict(obs, deterministic=True)
+    assert action.shape == (2,) and state.shape == (1, 2, 64)
+    action2, state2 = model2.predict(obs, state=state, deterministic=True)
+    assert not np.allclose(state, state2), "the GRU state must be carried through `state`"
+    _, reset_state = model2.predict(obs, state=state, episode_start=np.array([True]), deterministic=True)
+    np.testing.assert_allclose(reset_state, state)
+
+
+def test_keyboard_interrupt_leaves_a_usable_model(tmp_path):
+    class Interrupt(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps == 100:
+                raise KeyboardInterrupt
+            return True
+
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **FAST)
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(1000, callback=Interrupt())
+    assert model.num_timesteps == 100
+    model.save(tmp_path / "interrupted.zip")
+    model.learn(100, reset_num_timesteps=False)
+    assert model.num_timesteps >= 200
+    assert MATTAR.load(tmp_path / "interrupted.zip").num_timesteps == 100
+
+
+def test_task_rep_options():
+    with pytest.raises(ValueError, match="task_rep must be one of"):
+        MATTAR("PINPolicy", "mattar/Spread-2-v0", task_rep="mean")
+    zero = MATTAR("PINPolicy", "mattar/Spread-2-v0", task_rep="zero", **FAST)
+    zero.register_task("mattar/Spread-3-v0", np.ones(32), layout=zero.get_task("mattar/Spread-2-v0").layout)
+    assert not zero.task_z("mattar/Spread-3-v0").any()
+    assert zero.task_z("mattar/Spread-2-v0").any(), "sources keep their z"
+    ablation = MATTAR("PINPolicy", "mattar/Spread-2-v0", use_task_rep=False, **FAST)
+    assert ablation.policy.z_dim == 0
+    ablation.learn(100)
+    for attr, value in (("task_rep_dim", 32), ("repr_steps", 50_000), ("lambda1", 1.0), ("lambda2", 10.0), ("lambda_h", 0.1)):
+        assert getattr(ablation, attr) == value
+
+
+def test_setup_representation_hook_runs_once(monkeypatch):
+    calls = []
+    monkeypatch.setattr(MATTAR, "_setup_representation", lambda self: calls.append(1))
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **FAST)
+    model.learn(50)
+    model.learn(50)
+    assert calls == [1]
+    MATTAR("PINPolicy", "mattar/Spread-2-v0", use_task_rep=False, **FAST).learn(50)
+    assert calls == [1]
+
+
+def test_evaluate_with_a_given_z_on_an_unregistered_env():
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **FAST)
+    with pytest.raises(KeyError, match="unknown task 'mattar/Spread-5-v0'"):
+        model.evaluate("mattar/Spread-5-v0", n_episodes=2)
+    result = model.evaluate("mattar/Spread-5-v0", n_episodes=2, z=np.zeros(32, dtype=np.float32))
+    assert result["n_episodes"] == 2
+
+
+# -- bad input -------------------------------------------------------------------------------------
+def test_layouts_of_different_width_are_refused():
+    with pytest.raises(LayoutError, match="token width"):
+        MATTAR("PINPolicy", ["mattar/Spread-2-v0", "mattar/MPESpread-3-v0"], **FAST)
+    with pytest.raises(LayoutError, match="entity types differ"):
+        MATTAR("PINPolicy", ["mattar/Spread-2-v0", "mattar/Navigation-0-v0"], **FAST)
+
+
+def test_not_a_task_is_refused():
+    with pytest.raises(TypeError, match="TeamEnv"):
+        MATTAR("PINPolicy", gym.make("CartPole-v1"))
+    with pytest.raises(TypeError, match="TeamEnv"):
+        MATTAR("PINPolicy", 42)
+
+
+def test_more_sources_than_dimensions_is_refused():
+    with pytest.raises(ValueError, match="task_rep_dim >= number of sources"):
+        MATTAR("PINPolicy", ["mattar/Spread-2-v0", "mattar/Spread-3-v0", "mattar/Spread-4-v0"], task_rep_dim=2, **FAST)
+
+
+def test_predict_with_a_wrong_observation_shape():
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **FAST)
+    obs = make_team_vec_env("mattar/Spread-2-v0", n_envs=1).reset()
+    with pytest.raises(ValueError, match="shape"):
+        model.predict({**obs, "obs": obs["obs"][..., :-1]})
+    with pytest.raises(ValueError, match="expects"):
+        model.predict({**obs, "obs": obs["obs"][..., :-1]}, task_id="mattar/Spread-2-v0")
+    with pytest.raises(ValueError, match="observation dict"):
+        model.predict(obs["obs"])
