@@ -1,0 +1,118 @@
+"""Command line: ``python -m sb3_mattar.benchmark {transfer,finetune,report} ...``.
+
+Examples::
+
+    python -m sb3_mattar.benchmark transfer --family spread --sources 2 4 7 9 --unseen 3 5 6 8 \\
+        --seeds 5 --timesteps 2e6 --out results/spread
+    python -m sb3_mattar.benchmark transfer --family gather --profile quick --n-jobs 2 --out results/gather
+    python -m sb3_mattar.benchmark transfer --family navigation --profile quick --out results/navigation
+    python -m sb3_mattar.benchmark finetune --family spread --target 6 --init-from results/spread --out results/spread_ft
+    python -m sb3_mattar.benchmark report --out results/spread
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+
+from sb3_mattar.benchmark.profiles import FAMILIES, METHODS, PROFILES
+
+
+def steps(text: str) -> int:
+    """A step count written as an int or in float notation (``2e6``), e.g. for ``--timesteps``."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of steps such as 50000 or 2e6, got {text!r}") from None
+    if value < 0 or value != int(value):
+        raise argparse.ArgumentTypeError(f"expected a non-negative whole number of steps, got {text!r}")
+    return int(value)
+
+
+def json_dict(text: str) -> dict:
+    """A JSON object, e.g. ``--model-kwargs '{"n_envs": 4}'``."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise argparse.ArgumentTypeError(f"expected a JSON object, got {text!r} ({error})") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object, got {type(value).__name__}: {text!r}")
+    return value
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--family", choices=sorted(FAMILIES), default="spread", help="task family")
+    parser.add_argument("--profile", choices=sorted(PROFILES), default="paper", help="budget; explicit flags override it")
+    parser.add_argument("--sources", nargs="+", help="source tasks: sizes (2 4 7 9), names or full gymnasium ids")
+    parser.add_argument("--seeds", type=int, help="number of seeds (seeds 0..N-1)")
+    parser.add_argument("--timesteps", type=steps, help="training steps on the sources per run (e.g. 2e6)")
+    parser.add_argument("--adapt-steps", type=steps, help="steps to infer an unseen task's representation")
+    parser.add_argument("--eval-episodes", type=int, help="evaluation episodes per task")
+    parser.add_argument("--curve-every", type=steps, help="env steps between learning-curve points (0: none)")
+    parser.add_argument("--model-kwargs", type=json_dict, help="extra MATTAR constructor options as JSON")
+    parser.add_argument("--out", required=True, help="output folder (reruns resume from it)")
+    parser.add_argument("--n-jobs", type=int, default=1, help="parallel runs on this machine (processes)")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local", help="run locally or as Ray tasks")
+    parser.add_argument("--ray-address", help="Ray cluster address (default: start a local Ray)")
+    parser.add_argument("--force", action="store_true", help="rerun runs that already finished")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m sb3_mattar.benchmark", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    transfer = sub.add_parser("transfer", help="train MATTAR and its ablations, transfer, write the paper's tables")
+    _common(transfer)
+    transfer.add_argument("--unseen", nargs="+", help="unseen tasks: sizes, names or full ids")
+    transfer.add_argument("--methods", nargs="+", choices=sorted(METHODS), help="table rows (default: all three)")
+    finetune = sub.add_parser("finetune", help="fine-tune the transferred policy vs learning from scratch")
+    _common(finetune)
+    finetune.add_argument("--target", help="the unseen task to fine-tune on (default: the family's first unseen task)")
+    finetune.add_argument("--finetune-steps", type=steps, help="steps of each fine-tuning / from-scratch run")
+    finetune.add_argument("--init-from", help="a transfer benchmark folder whose trained MATTAR models are reused")
+    report = sub.add_parser("report", help="rebuild the tables, plots and JSON of an output folder")
+    report.add_argument("--out", required=True, help="output folder of a transfer or finetune benchmark")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from sb3_mattar.benchmark.suite import finetune_benchmark, rebuild_report, resolve_config, transfer_benchmark
+
+    args = make_parser().parse_args(argv)
+    if args.command == "report":
+        rebuild_report(args.out)
+        print(f"report rebuilt in {args.out}")
+        return 0
+    common = {
+        "family": args.family,
+        "profile": args.profile,
+        "sources": args.sources,
+        "seeds": args.seeds,
+        "timesteps": args.timesteps,
+        "adapt_steps": args.adapt_steps,
+        "eval_episodes": args.eval_episodes,
+        "curve_every": args.curve_every,
+        "model_kwargs": args.model_kwargs,
+    }
+    run = {"n_jobs": args.n_jobs, "backend": args.backend, "ray_address": args.ray_address, "force": args.force}
+    run["progress"] = not args.no_progress
+    if args.command == "transfer":
+        config = resolve_config(**common, unseen=args.unseen, methods=args.methods)
+        transfer_benchmark(args.out, config, **run)
+        report_file = os.path.join(args.out, "report.md")
+    else:
+        config = resolve_config(**common, unseen=[args.target] if args.target else None, finetune_steps=args.finetune_steps)
+        config["unseen"] = config["unseen"][:1]
+        config["init_from"] = args.init_from
+        finetune_benchmark(args.out, config, **run)
+        report_file = os.path.join(args.out, "finetune_report.md")
+    with open(report_file) as f:
+        print(f.read())
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,205 @@
+"""Benchmark profiles (budgets), task families and the compared methods.
+
+A *profile* fixes the budget of one benchmark: seeds, training steps, adaptation steps, episodes
+per evaluation, how often learning curves are sampled, and small MATTAR overrides that keep the
+cheap profiles cheap. Every explicit command-line flag overrides its profile's value, and the
+resolved values are written into every output, so a table always says what produced it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from typing import Any
+
+# ---------------------------------------------------------------------------------------------
+# Methods: MATTAR and the paper's two ablations (Section 4.1)
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """One row of the transfer table.
+
+    :param key: short name used in folders and on the command line.
+    :param label: the paper's row label.
+    :param kwargs: MATTAR constructor options that define the method.
+    :param adapts: whether an unseen task's representation is inferred before evaluating it.
+    """
+
+    key: str
+    label: str
+    kwargs: dict[str, Any]
+    adapts: bool
+
+
+METHODS: dict[str, Method] = {
+    m.key: m
+    for m in (
+        Method("mattar", "MATTAR", {"use_task_rep": True, "task_rep": "learned"}, adapts=True),
+        # The paper trains the same MATTAR model and feeds z = 0 at transfer.
+        Method("no_task_rep", "w/o task rep.", {"use_task_rep": False}, adapts=False),
+        Method("zero_task_rep", "0 task rep.", {"use_task_rep": True, "task_rep": "zero"}, adapts=True),
+    )
+}
+
+# Fine-tuning comparison (paper Section 4.2, Figure 4).
+FINETUNE_VARIANTS: dict[str, str] = {
+    "finetune": "MATTAR fine-tuning",
+    "scratch_no_rep": "Learn from scratch w/o repr.",
+    "scratch_rep": "Learn from scratch w/ repr.",
+}
+
+# ---------------------------------------------------------------------------------------------
+# Task families
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Family:
+    """A task family: how a task name becomes a gymnasium id, and the paper's default tasks.
+
+    :param name: family name on the command line.
+    :param id_format: gymnasium id with ``{}`` where the task name goes.
+    :param sources: default source task names.
+    :param unseen: default unseen task names.
+    """
+
+    name: str
+    id_format: str
+    sources: tuple[str, ...]
+    unseen: tuple[str, ...]
+
+    def env_id(self, task: str | int) -> str:
+        """Gymnasium id of one task; a full id (containing ``/``) passes through unchanged."""
+        task = str(task)
+        return task if "/" in task else self.id_format.format(task)
+
+
+FAMILIES: dict[str, Family] = {
+    f.name: f
+    for f in (
+        Family("spread", "mattar/Spread-{}-v0", ("2", "4", "7", "9"), ("3", "5", "6", "8")),
+        Family("gather", "mattar/Gather-{}-v0", ("2", "4", "7", "9"), ("3", "5", "10", "15")),
+        # The case study: eight source goals; unseen goal "unseen-3" lies between source goals 3
+        # (nearest) and 4 (second nearest), as the paper's unseen goal lies near its task-4 and task-3.
+        Family("navigation", "mattar/Navigation-{}-v0", tuple(str(k) for k in range(8)), ("unseen-3",)),
+    )
+}
+
+
+def task_size(env_id: str) -> int | None:
+    """Number of agents encoded in a grid-MPE id (``mattar/Spread-5-v0`` -> 5), else None."""
+    match = re.fullmatch(r"mattar/(?:Spread|Gather)-(\d+)-v\d+", env_id)
+    return int(match.group(1)) if match else None
+
+
+def task_label(env_id: str) -> str:
+    """Short column label of a task: ``mattar/Spread-5-v0`` -> ``5``, ``mattar/Navigation-3-v0`` -> ``3``."""
+    match = re.fullmatch(r"mattar/[A-Za-z]+-(.+)-v\d+", env_id)
+    return match.group(1) if match else env_id
+
+
+# ---------------------------------------------------------------------------------------------
+# Profiles
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Profile:
+    """The budget of one benchmark.
+
+    :param name: profile name.
+    :param seeds: number of seeds (seeds ``0 .. seeds-1``).
+    :param timesteps: training env steps on the source tasks, per run.
+    :param adapt_steps: env steps collected to infer each unseen task's representation.
+    :param eval_episodes: episodes per task in the final zero-shot evaluation.
+    :param curve_every: env steps between two learning-curve points.
+    :param curve_episodes: episodes per source task at each learning-curve point.
+    :param finetune_steps: env steps of each fine-tuning / from-scratch run.
+    :param methods: keys of :data:`METHODS` to run.
+    :param max_sources: keep only the first ``max_sources`` default source tasks (None: all).
+    :param max_unseen: keep only the first ``max_unseen`` default unseen tasks (None: all).
+    :param model_kwargs: MATTAR constructor overrides (e.g. a shorter phase 1 for cheap profiles).
+    :param note: one sentence printed with every table made under this profile.
+    """
+
+    name: str
+    seeds: int
+    timesteps: int
+    adapt_steps: int
+    eval_episodes: int
+    curve_every: int
+    curve_episodes: int
+    finetune_steps: int
+    methods: tuple[str, ...] = tuple(METHODS)
+    max_sources: int | None = None
+    max_unseen: int | None = None
+    model_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    note: str = ""
+
+
+PROFILES: dict[str, Profile] = {
+    p.name: p
+    for p in (
+        Profile(
+            name="tiny",
+            seeds=1,
+            timesteps=2_000,
+            adapt_steps=500,
+            eval_episodes=4,
+            curve_every=1_000,
+            curve_episodes=2,
+            finetune_steps=1_000,
+            max_sources=2,
+            max_unseen=1,
+            model_kwargs={},
+            note="tiny: a smoke test (CI); its figures mean nothing.",
+        ),
+        Profile(
+            name="quick",
+            seeds=2,
+            timesteps=100_000,
+            adapt_steps=10_000,
+            eval_episodes=32,
+            curve_every=10_000,
+            curve_episodes=8,
+            finetune_steps=50_000,
+            model_kwargs={},
+            note="quick: a reduced budget that fits one family in <= 40 min on a 2-core CPU; not the paper's budget.",
+        ),
+        Profile(
+            name="paper",
+            seeds=5,
+            timesteps=2_000_000,
+            adapt_steps=50_000,
+            eval_episodes=32,
+            curve_every=50_000,
+            curve_episodes=16,
+            finetune_steps=2_000_000,
+            note="paper: the paper's budget (2M steps, 5 seeds, 50k adaptation steps, 32 episodes).",
+        ),
+    )
+}
+
+
+def get_profile(name: str) -> Profile:
+    """The profile called ``name``, with a clear error for an unknown one."""
+    if name not in PROFILES:
+        raise ValueError(f"unknown profile {name!r}: expected one of {sorted(PROFILES)}")
+    return PROFILES[name]
+
+
+def get_family(name: str) -> Family:
+    """The task family called ``name``, with a clear error for an unknown one."""
+    if name not in FAMILIES:
+        raise ValueError(f"unknown task family {name!r}: expected one of {sorted(FAMILIES)}")
+    return FAMILIES[name]
+
+
+def get_method(key: str) -> Method:
+    """The method called ``key`` (a key or the paper's label), with a clear error for an unknown one."""
+    for method in METHODS.values():
+        if key in (method.key, method.label):
+            return method
+    raise ValueError(f"unknown method {key!r}: expected one of {sorted(METHODS)}")

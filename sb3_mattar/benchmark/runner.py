@@ -1,0 +1,144 @@
+"""Run a grid of independent benchmark runs: skip finished ones, run the rest, store each result.
+
+Backends:
+
+- ``local`` with ``n_jobs=1``: runs one after the other in this process (easiest to debug);
+- ``local`` with ``n_jobs>1``: a :class:`~concurrent.futures.ProcessPoolExecutor` (spawn
+  context, one torch thread per worker, so the workers do not fight over the cores);
+- ``ray``: the same runs as Ray tasks (:mod:`sb3_mattar.benchmark.ray_backend`).
+
+Every backend ends the same way: this process writes ``<out>/runs/<run>/result.json`` from the
+dictionary the run returned, so the tables built from any backend are the same.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import multiprocessing
+import os
+import time
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
+
+from tqdm.auto import tqdm
+
+from sb3_mattar.benchmark.spec import RESULT_FILE, RunSpec, git_commit, load_finished, package_versions, run_dir, write_json
+
+# A run function: does one run, may write files (a saved model) into the folder it is given,
+# and returns the run's raw figures as a JSON-serialisable dict.
+RunFn = Callable[[RunSpec, str], dict[str, Any]]
+
+
+class RunFailedError(RuntimeError):
+    """One or more runs of a grid raised; the others were finished and stored."""
+
+
+def execute(run_fn: RunFn, spec: RunSpec, folder: str) -> dict[str, Any]:
+    """Do one run and wrap its figures with what makes them reproducible.
+
+    :param run_fn: the run function.
+    :param spec: the run.
+    :param folder: where the run may write its files.
+    :return: the full result: ``spec``, ``figures`` (what ``run_fn`` returned), package
+        versions, git commit, wall time and ``complete=True``.
+    """
+    os.makedirs(folder, exist_ok=True)
+    start = time.perf_counter()
+    figures = run_fn(spec, folder)
+    return {
+        "complete": True,
+        "spec": spec.to_dict(),
+        "figures": figures,
+        "versions": package_versions(),
+        "git_commit": git_commit(),
+        "wall_time_s": time.perf_counter() - start,
+    }
+
+
+def _init_worker() -> None:
+    # One thread per process: n_jobs processes on n_jobs cores, no oversubscription.
+    import torch as th
+
+    th.set_num_threads(1)
+
+
+def _local_results(
+    run_fn: RunFn, todo: Sequence[tuple[RunSpec, str]], n_jobs: int
+) -> Iterator[tuple[RunSpec, dict[str, Any] | BaseException]]:
+    if n_jobs == 1:
+        for spec, folder in todo:
+            try:
+                yield spec, execute(run_fn, spec, folder)
+            except Exception as error:  # keep going: one broken run must not lose the others
+                yield spec, error
+        return
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(max_workers=n_jobs, mp_context=context, initializer=_init_worker) as pool:
+        futures = {pool.submit(execute, run_fn, spec, folder): spec for spec, folder in todo}
+        for future in concurrent.futures.as_completed(futures):
+            error = future.exception()
+            yield futures[future], (error if error is not None else future.result())
+
+
+def run_grid(
+    specs: Sequence[RunSpec],
+    out_dir: str,
+    run_fn: RunFn,
+    n_jobs: int = 1,
+    backend: str = "local",
+    ray_address: str | None = None,
+    force: bool = False,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Run every spec not finished yet and return all results, in the order of ``specs``.
+
+    :param specs: the runs.
+    :param out_dir: benchmark output folder; run ``s`` lives in ``<out>/runs/<s.name>``.
+    :param run_fn: what one run does (module-level, so that worker processes can import it).
+    :param n_jobs: parallel runs (local backend).
+    :param backend: ``"local"`` or ``"ray"``.
+    :param ray_address: Ray cluster address (None: start a local Ray).
+    :param force: run again even where a finished result exists.
+    :param progress: show a progress bar over the whole grid.
+    :raises RunFailedError: after all other runs finished, if any run raised.
+    """
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    if not isinstance(n_jobs, int) or n_jobs < 1:
+        raise ValueError(f"n_jobs must be an int >= 1, got {n_jobs!r}")
+    names = [spec.name for spec in specs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"two runs of the grid share a folder name: {names}")
+
+    results: dict[str, dict[str, Any]] = {}
+    todo = []
+    for spec in specs:
+        folder = run_dir(out_dir, spec)
+        finished = None if force else load_finished(folder, spec)
+        if finished is not None:
+            results[spec.name] = finished
+        else:
+            todo.append((spec, folder))
+
+    if backend == "ray":
+        from sb3_mattar.benchmark.ray_backend import ray_results
+
+        stream = ray_results(run_fn, todo, address=ray_address)
+    else:
+        stream = _local_results(run_fn, todo, n_jobs)
+
+    failures = []
+    with tqdm(total=len(specs), initial=len(results), desc="benchmark runs", unit="run", disable=not progress) as bar:
+        for spec, outcome in stream:
+            if isinstance(outcome, BaseException):
+                failures.append((spec.name, outcome))
+                bar.write(f"run {spec.name} failed: {outcome!r}")
+            else:
+                write_json(os.path.join(run_dir(out_dir, spec), RESULT_FILE), outcome)
+                results[spec.name] = outcome
+            bar.update()
+    if failures:
+        details = "\n".join(f"- {name}:\n{''.join(traceback.format_exception(error))}" for name, error in failures)
+        raise RunFailedError(f"{len(failures)} of {len(specs)} runs failed (the others are stored):\n{details}")
+    return [results[spec.name] for spec in specs]

@@ -1,0 +1,227 @@
+"""What one benchmark run does with MATTAR: train, record learning curves, adapt, evaluate.
+
+Two run functions (see :data:`sb3_mattar.benchmark.runner.RunFn`): :func:`transfer_run` (paper
+Section 4.1, Tables 4-6) and :func:`finetune_run` (Section 4.2, Figure 4). Every call into
+MATTAR's public API is in this module, in small functions, so an API change is fixed in one place.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_mattar.benchmark.profiles import METHODS, Method, get_method
+from sb3_mattar.benchmark.spec import RunSpec
+
+MODEL_FILE = "model.zip"
+METRICS = ("success_rate", "mean_return", "mean_length")
+# Offset of the evaluation envs' seeds, so evaluation never replays the training envs' episodes.
+EVAL_SEED_OFFSET = 100_000
+
+
+def evaluate_task(model: Any, task: str, n_episodes: int, seed: int, z: np.ndarray | None = None) -> dict[str, float]:
+    """Greedy evaluation of one task: success rate, mean return, mean length.
+
+    :param model: a MATTAR model.
+    :param task: gymnasium id of the task.
+    :param n_episodes: episodes to run.
+    :param seed: seed of the evaluation envs.
+    :param z: representation to feed instead of the task's own (``0 task rep.``).
+    """
+    raw = model.evaluate(task, n_episodes=n_episodes, deterministic=True, z=z, seed=seed)
+    return {key: float(raw[key]) for key in METRICS}
+
+
+class LearningCurveCallback(BaseCallback):
+    """Every ``every`` env steps, evaluate the model greedily on each task and keep the success rates.
+
+    :param tasks: gymnasium ids of the tasks to evaluate.
+    :param every: env steps between two points (0: no curve).
+    :param n_episodes: episodes per task per point.
+    :param seed: seed of the evaluation envs.
+    """
+
+    def __init__(self, tasks: Sequence[str], every: int, n_episodes: int, seed: int) -> None:
+        super().__init__(verbose=0)
+        self.tasks, self.every, self.n_episodes, self.seed = list(tasks), every, n_episodes, seed
+        self.steps: list[int] = []
+        self.success: dict[str, list[float]] = {task: [] for task in self.tasks}
+        self.eval_time_s = 0.0
+        self._next = every
+
+    def _record(self) -> None:
+        start = time.perf_counter()
+        self.steps.append(int(self.num_timesteps))
+        for task in self.tasks:
+            self.success[task].append(evaluate_task(self.model, task, self.n_episodes, self.seed)["success_rate"])
+        self.eval_time_s += time.perf_counter() - start
+
+    def _on_step(self) -> bool:
+        if self.every and self.num_timesteps >= self._next:
+            self._record()
+            while self._next <= self.num_timesteps:
+                self._next += self.every
+        return True
+
+    def _on_training_end(self) -> None:
+        # Always end the curve at the final step count, so it reaches the final policy.
+        if self.every and (not self.steps or self.steps[-1] < self.num_timesteps):
+            self._record()
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"steps": list(self.steps), "success": {t: list(v) for t, v in self.success.items()}}
+
+
+# -- MATTAR calls --------------------------------------------------------------------------------
+
+
+def new_model(tasks: Sequence[str], method: Method, spec: RunSpec) -> Any:
+    """A fresh MATTAR model for ``tasks`` with the method's options and the run's overrides."""
+    from sb3_mattar.mattar.mattar import MATTAR
+
+    return MATTAR("PINPolicy", list(tasks), seed=spec.seed, verbose=0, **method.kwargs, **spec.model_kwargs)
+
+
+def load_model(path: str) -> Any:
+    from sb3_mattar.mattar.mattar import MATTAR
+
+    return MATTAR.load(path)
+
+
+def adapt(model: Any, task: str, spec: RunSpec) -> dict[str, Any]:
+    """Infer an unseen task's representation (paper: 50k steps, explainer frozen); return it as a dict."""
+    return model.adapt(task, steps=spec.adapt_steps, seed=spec.seed).to_dict()
+
+
+def learn_on(model: Any, task: str, steps: int, callback: BaseCallback) -> None:
+    """Fine-tune ``model`` on ``task`` for ``steps`` env steps, the task's z fixed (paper Section 4.2)."""
+    model.set_env(task)  # a task registered by adapt() keeps its z
+    model.learn(steps, callback=callback)
+
+
+def register_z(model: Any, task: str, z: Sequence[float]) -> None:
+    """Register ``task`` in ``model`` with a given representation ``z`` (not a source: z stays fixed)."""
+    from sb3_mattar.common.utils import make_task_vec_env, task_episode_limit, task_layout
+
+    vec_env = make_task_vec_env(task, n_envs=1)
+    try:
+        model.register_task(
+            task, np.asarray(z, dtype=np.float32), layout=task_layout(vec_env), episode_limit=task_episode_limit(vec_env)
+        )
+    finally:
+        vec_env.close()
+
+
+# -- transfer (Section 4.1) ----------------------------------------------------------------------
+
+
+def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
+    """Train one method on the sources, adapt to each unseen task, evaluate zero-shot on every task.
+
+    A ``mattar`` run also yields the ``0 task rep.`` row: the paper's ablation is the *same*
+    trained MATTAR model with z = 0 fed to the policy at test time (on source and unseen tasks;
+    paper Section 4.1 and Tables 1-5), so it needs no training of its own.
+
+    :return: ``{"eval": {method: {task: metrics}}, "task_reps": {unseen: rep}, "curve": ...,
+        "timing_s": ...}``
+    """
+    method = get_method(spec.method)
+    if spec.kind != "transfer":
+        raise ValueError(f"transfer_run got a {spec.kind!r} run")
+    model = new_model(spec.sources, method, spec)
+    eval_seed = spec.seed + EVAL_SEED_OFFSET
+    curve = LearningCurveCallback(spec.sources, spec.curve_every, spec.curve_episodes, eval_seed)
+    timing: dict[str, float] = {}
+
+    start = time.perf_counter()
+    model.learn(spec.timesteps, callback=curve)
+    timing["train"] = time.perf_counter() - start - curve.eval_time_s
+    timing["curve_eval"] = curve.eval_time_s
+    model.save(os.path.join(folder, MODEL_FILE))
+
+    start = time.perf_counter()
+    reps = {task: adapt(model, task, spec) for task in spec.unseen} if method.adapts else {}
+    timing["adapt"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    tasks = list(spec.sources) + list(spec.unseen)
+    evals = {method.key: {t: evaluate_task(model, t, spec.eval_episodes, eval_seed) for t in tasks}}
+    if method.key == "mattar":
+        zero = np.zeros(model.task_rep_dim, dtype=np.float32)
+        evals["zero_task_rep"] = {t: evaluate_task(model, t, spec.eval_episodes, eval_seed, z=zero) for t in tasks}
+    timing["eval"] = time.perf_counter() - start
+    return {
+        "eval": evals,
+        "task_reps": reps,
+        "curve": curve.to_dict(),
+        "timing_s": timing,
+        "num_timesteps": int(model.num_timesteps),
+    }
+
+
+def methods_to_train(rows: Sequence[str]) -> list[str]:
+    """The runs needed for the table rows ``rows``: ``0 task rep.`` comes from the ``mattar`` runs."""
+    keys = [get_method(row).key for row in rows]
+    return [key for key in METHODS if key in keys and key != "zero_task_rep"] + (
+        ["mattar"] if "zero_task_rep" in keys and "mattar" not in keys else []
+    )
+
+
+# -- fine-tuning (Section 4.2) -------------------------------------------------------------------
+
+
+def finetune_run(spec: RunSpec, folder: str) -> dict[str, Any]:
+    """One curve of the fine-tuning comparison on the target task ``spec.unseen[0]``.
+
+    - ``finetune``: MATTAR trained on the sources (or loaded from ``spec.init_from``), adapted to
+      the target, then trained on it with its z fixed;
+    - ``scratch_no_rep``: a new policy without task representation, trained on the target only;
+    - ``scratch_rep``: a new policy with a z input, fed the fine-tuning run's z
+      (``spec.model_kwargs["task_z"]``), trained on the target only.
+
+    :return: ``{"curve": {"steps", "success": {target: [...]}}, "task_rep": ..., "timing_s": ...}``
+    """
+    if spec.kind != "finetune":
+        raise ValueError(f"finetune_run got a {spec.kind!r} run")
+    target = spec.unseen[0]
+    kwargs = dict(spec.model_kwargs)
+    task_z = kwargs.pop("task_z", None)
+    plain = RunSpec(**{**spec.to_dict(), "model_kwargs": kwargs})
+    eval_seed = spec.seed + EVAL_SEED_OFFSET
+    curve = LearningCurveCallback([target], spec.curve_every, spec.curve_episodes, eval_seed)
+    timing: dict[str, float] = {}
+    rep = None
+    start = time.perf_counter()
+    if spec.method == "finetune":
+        if spec.init_from:
+            model = load_model(os.path.join(spec.init_from, MODEL_FILE))
+        else:
+            model = new_model(spec.sources, METHODS["mattar"], plain)
+            model.learn(spec.timesteps)
+        rep = adapt(model, target, spec)
+    elif spec.method == "scratch_no_rep":
+        model = new_model([target], METHODS["no_task_rep"], plain)
+    elif spec.method == "scratch_rep":
+        if task_z is None:
+            raise ValueError("a scratch_rep run needs the fine-tuning run's z in model_kwargs['task_z']")
+        # The sources only give the model its architecture and registry; nothing is trained on them.
+        model = new_model(spec.sources, METHODS["mattar"], plain)
+        register_z(model, target, task_z)
+    else:
+        raise ValueError(f"unknown fine-tuning variant {spec.method!r}: expected finetune, scratch_no_rep or scratch_rep")
+    timing["setup"] = time.perf_counter() - start
+    zero_shot = evaluate_task(model, target, spec.eval_episodes, eval_seed) if spec.method != "scratch_no_rep" else None
+
+    start = time.perf_counter()
+    if spec.method == "scratch_no_rep":
+        model.learn(spec.finetune_steps, callback=curve)
+    else:
+        learn_on(model, target, spec.finetune_steps, curve)
+    timing["learn"] = time.perf_counter() - start - curve.eval_time_s
+    final = evaluate_task(model, target, spec.eval_episodes, eval_seed)
+    return {"curve": curve.to_dict(), "task_rep": rep, "zero_shot": zero_shot, "final": final, "timing_s": timing}

@@ -1,0 +1,140 @@
+"""What one benchmark run is, where it lives on disk, and how its result is stored."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+from importlib import metadata
+from typing import Any
+
+RESULT_FILE = "result.json"
+VERSIONED_PACKAGES = ("sb3_mattar", "torch", "stable-baselines3", "gymnasium", "pettingzoo", "numpy")
+
+
+@dataclasses.dataclass
+class RunSpec:
+    """One independent run of the grid: (kind, family, method, seed) and its budget.
+
+    :param kind: ``"transfer"`` (train on sources, adapt, evaluate) or ``"finetune"``.
+    :param family: task family name.
+    :param method: a :data:`~sb3_mattar.benchmark.profiles.METHODS` key (transfer) or a
+        :data:`~sb3_mattar.benchmark.profiles.FINETUNE_VARIANTS` key (finetune).
+    :param seed: random seed of the run.
+    :param sources: gymnasium ids of the source tasks.
+    :param unseen: gymnasium ids of the unseen tasks (finetune: the one target task).
+    :param timesteps: training env steps on the sources.
+    :param adapt_steps: env steps to infer each unseen task's representation.
+    :param eval_episodes: episodes per task in the final evaluation.
+    :param curve_every: env steps between two learning-curve points.
+    :param curve_episodes: episodes per task at each learning-curve point.
+    :param finetune_steps: env steps of fine-tuning / learning from scratch (finetune only).
+    :param model_kwargs: extra MATTAR constructor options.
+    :param init_from: finetune only: a transfer run folder whose saved MATTAR model is reused
+        instead of training a new one on the sources (None: train one).
+    """
+
+    kind: str
+    family: str
+    method: str
+    seed: int
+    sources: tuple[str, ...]
+    unseen: tuple[str, ...]
+    timesteps: int
+    adapt_steps: int
+    eval_episodes: int
+    curve_every: int
+    curve_episodes: int
+    finetune_steps: int = 0
+    model_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    init_from: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("transfer", "finetune"):
+            raise ValueError(f"RunSpec.kind must be 'transfer' or 'finetune', got {self.kind!r}")
+        self.sources = tuple(self.sources)
+        self.unseen = tuple(self.unseen)
+        for name in ("seed", "timesteps", "adapt_steps", "eval_episodes", "curve_every", "curve_episodes", "finetune_steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"RunSpec.{name} must be a non-negative int, got {value!r} ({type(value).__name__})")
+        if not self.sources:
+            raise ValueError("RunSpec needs at least one source task")
+
+    @property
+    def name(self) -> str:
+        """Folder name of the run: ``<method>_seed<k>``."""
+        return f"{self.method}_seed{self.seed}"
+
+    def to_dict(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        data["sources"] = list(self.sources)
+        data["unseen"] = list(self.unseen)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunSpec:
+        return cls(**data)
+
+
+def run_dir(out_dir: str, spec: RunSpec) -> str:
+    """``<out>/runs/<method>_seed<k>``: the folder that holds one run's files."""
+    return os.path.join(out_dir, "runs", spec.name)
+
+
+def write_json(path: str, data: Any) -> None:
+    """Write JSON atomically, so an interrupted run never leaves a half-written result."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1, sort_keys=True)
+    os.replace(tmp, path)
+
+
+def load_finished(path: str, spec: RunSpec) -> dict[str, Any] | None:
+    """The stored result of ``spec`` in run folder ``path`` if it finished, else None.
+
+    :raises ValueError: if the folder holds a finished run of a different configuration (a
+        table must never mix budgets); use another ``--out`` or ``--force``.
+    """
+    file = os.path.join(path, RESULT_FILE)
+    if not os.path.exists(file):
+        return None
+    try:
+        with open(file) as f:
+            result = json.load(f)
+    except json.JSONDecodeError:
+        return None  # a torn file from a crash: run again
+    if not result.get("complete"):
+        return None
+    if result.get("spec") != spec.to_dict():
+        stored = result.get("spec", {})
+        diff = {k: (stored.get(k), v) for k, v in spec.to_dict().items() if stored.get(k) != v}
+        raise ValueError(
+            f"{file} holds a finished run of another configuration (stored, requested): {diff}; "
+            "use another --out, or --force to run it again"
+        )
+    return result
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages a result depends on (``"missing"`` where not installed)."""
+    versions = {}
+    for name in VERSIONED_PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "missing"
+    return versions
+
+
+def git_commit() -> str | None:
+    """The git commit of the sb3_mattar checkout, or None outside a git checkout."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    commit = out.stdout.strip()
+    return commit or None

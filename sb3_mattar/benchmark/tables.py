@@ -1,0 +1,166 @@
+"""Aggregate run results over seeds and write them as the paper's tables (Markdown) and JSON.
+
+Everything here reads only the stored run results, so a report can be rebuilt at any time
+(``python -m sb3_mattar.benchmark report --out DIR``) and is the same whatever backend ran it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from sb3_mattar.benchmark.paper import PAPER_CASE_STUDY, paper_cell
+from sb3_mattar.benchmark.profiles import METHODS, get_method, task_label, task_size
+
+MISSING = "n/a"
+
+
+def mean_std(values: Sequence[float]) -> dict[str, Any]:
+    """Mean and (population) standard deviation over seeds, with the raw values."""
+    array = np.asarray(values, dtype=np.float64)
+    if array.size == 0:
+        return {"mean": None, "std": None, "n": 0, "values": []}
+    return {"mean": float(array.mean()), "std": float(array.std()), "n": int(array.size), "values": array.tolist()}
+
+
+def _rows(results: Sequence[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Table row key -> the runs that evaluated it (a ``mattar`` run also evaluates ``zero_task_rep``)."""
+    grouped: dict[str, list[dict[str, Any]]] = {}
+    for result in results:
+        for key in result["figures"]["eval"]:
+            grouped.setdefault(key, []).append(result)
+    # The paper's row order, then anything else.
+    order = [key for key in METHODS if key in grouped] + sorted(set(grouped) - set(METHODS))
+    return {key: grouped[key] for key in order}
+
+
+def summarise_transfer(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Per table row: success / return / length on every task and mu / source errors per unseen task.
+
+    :param results: stored transfer results (see :func:`sb3_mattar.benchmark.runner.execute`).
+    :return: ``{row_key: {"label", "seeds", "success_rate": {task: mean_std}, "mean_return": ...,
+        "mean_length": ..., "weights": {unseen: {source: mean_std}}, "source_errors": ...}}``;
+        weights are given for the row of the model that inferred them.
+    """
+    summary: dict[str, Any] = {}
+    for key, runs in _rows(results).items():
+        entry: dict[str, Any] = {"label": get_method(key).label if key in METHODS else key}
+        entry["seeds"] = sorted(run["spec"]["seed"] for run in runs)
+        tasks = list(runs[0]["spec"]["sources"]) + list(runs[0]["spec"]["unseen"])
+        for metric in ("success_rate", "mean_return", "mean_length"):
+            entry[metric] = {t: mean_std([run["figures"]["eval"][key][t][metric] for run in runs]) for t in tasks}
+        own = [run for run in runs if run["spec"]["method"] == key]
+        for field in ("weights", "source_errors"):
+            entry[field] = {}
+            for unseen in runs[0]["spec"]["unseen"]:
+                reps = [run["figures"]["task_reps"][unseen] for run in own if unseen in run["figures"].get("task_reps", {})]
+                if reps and reps[0].get(field):
+                    sources = list(reps[0][field])
+                    entry[field][unseen] = {s: mean_std([rep[field][s] for rep in reps]) for s in sources}
+        summary[key] = entry
+    return summary
+
+
+def _fmt(mean: float | None, std: float | None, spec: str = ".2f") -> str:
+    return MISSING if mean is None else f"{mean:{spec}} ± {std:{spec}}"
+
+
+def transfer_table(summary: dict[str, Any], family: str, sources: Sequence[str], unseen: Sequence[str]) -> str:
+    """The paper's Table 4/5 layout: rows are methods, columns source then unseen tasks.
+
+    Each cell reads ``ours / paper`` (mean ± std over seeds); ``n/a`` where there is no figure.
+    """
+    tasks = list(sources) + list(unseen)
+    header = ["", "Source tasks"] + [""] * (len(sources) - 1) + ["Unseen tasks"] + [""] * (len(unseen) - 1)
+    lines = [_row(header), _row(["---"] * len(header)), _row([""] + [task_label(t) for t in tasks])]
+    for entry in summary.values():
+        cells = [entry["label"]]
+        for task in tasks:
+            ours = entry["success_rate"].get(task, {})
+            paper = paper_cell(family, entry["label"], task_size(task))
+            theirs = _fmt(*paper) if paper else MISSING
+            cells.append(f"{_fmt(ours.get('mean'), ours.get('std'))} / {theirs}")
+        lines.append(_row(cells))
+    return "\n".join(lines)
+
+
+def metric_table(summary: dict[str, Any], metric: str, tasks: Sequence[str]) -> str:
+    """Ours only: one metric (``mean_return`` or ``mean_length``) per method and task."""
+    lines = [_row([""] + [task_label(t) for t in tasks]), _row(["---"] * (len(tasks) + 1))]
+    for entry in summary.values():
+        cells = [entry["label"]] + [_fmt(entry[metric][t]["mean"], entry[metric][t]["std"]) for t in tasks]
+        lines.append(_row(cells))
+    return "\n".join(lines)
+
+
+def weights_table(per_unseen: dict[str, dict[str, dict[str, Any]]], sources: Sequence[str], spec: str = ".2f") -> str:
+    """The paper's Table 6 layout: rows are source tasks, columns unseen tasks, cells mean ± std.
+
+    :param spec: format of each number (``".3g"`` for prediction errors).
+    """
+    unseen = list(per_unseen)
+    lines = [_row(["Source"] + [task_label(u) for u in unseen]), _row(["---"] * (len(unseen) + 1))]
+    for source in sources:
+        cells = [task_label(source)]
+        for u in unseen:
+            cell = per_unseen[u].get(source, {})
+            cells.append(_fmt(cell.get("mean"), cell.get("std"), spec))
+        lines.append(_row(cells))
+    return "\n".join(lines)
+
+
+def case_study_lines(per_unseen_weights: dict[str, Any], per_unseen_errors: dict[str, Any]) -> list[str]:
+    """For each unseen task: our two largest weights and two lowest errors, beside the paper's expectation."""
+    lines = [f"Paper (Section 3, Figure 3a): {PAPER_CASE_STUDY['expectation']}.", ""]
+    for unseen, weights in per_unseen_weights.items():
+        top = sorted(weights.items(), key=lambda kv: -kv[1]["mean"])[:2]
+        errors = per_unseen_errors.get(unseen, {})
+        low = sorted(errors.items(), key=lambda kv: kv[1]["mean"])[:2]
+        top_text = ", ".join(f"{task_label(s)} ({v['mean']:.2f})" for s, v in top)
+        low_text = ", ".join(f"{task_label(s)} ({v['mean']:.3g})" for s, v in low) or MISSING
+        lines.append(f"- {task_label(unseen)}: largest mu on {top_text}; lowest prediction error on {low_text}")
+    return lines
+
+
+def _row(cells: Sequence[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def transfer_report(summary: dict[str, Any], config: dict[str, Any]) -> str:
+    """The whole Markdown report of a transfer benchmark."""
+    family, sources, unseen = config["family"], config["sources"], config["unseen"]
+    parts = [
+        f"# Transfer benchmark: {family}",
+        "",
+        f"Command: `{config['command']}`",
+        "",
+        f"Profile {config['profile']}: {config['profile_note']}",
+        f"Budget: {config['seeds']} seed(s), {config['timesteps']} training steps per run, "
+        f"{config['adapt_steps']} adaptation steps per unseen task, {config['eval_episodes']} evaluation episodes per task.",
+        "",
+        "## Zero-shot success rate (ours / paper, mean ± std over seeds)",
+        "",
+        transfer_table(summary, family, sources, unseen),
+        "",
+        "## Mean return (ours)",
+        "",
+        metric_table(summary, "mean_return", list(sources) + list(unseen)),
+    ]
+    for key, entry in summary.items():
+        if not entry["weights"]:
+            continue
+        parts += [
+            "",
+            f"## Learned mu per unseen task ({entry['label']}; the paper's Table 6)",
+            "",
+            weights_table(entry["weights"], sources),
+            "",
+            f"## Forward-model error per source task under the unseen task's z ({entry['label']}; Figure 3a)",
+            "",
+            weights_table(entry["source_errors"], sources, ".3g") if entry["source_errors"] else MISSING,
+        ]
+        if family == "navigation" and key == "mattar":
+            parts += ["", "## Case study", "", *case_study_lines(entry["weights"], entry["source_errors"])]
+    return "\n".join(parts) + "\n"
