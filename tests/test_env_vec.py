@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -172,3 +174,32 @@ class PlainTeamSpaces(gym.Env):
 
     def step(self, action):
         return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def test_reset_options_reach_the_copies():
+    vec = make_team_vec_env("mattar/Spread-2-v0", n_envs=2)
+    vec.set_options({"agents": [[0, 0], [5, 5]], "landmarks": [[0, 5], [5, 0]]})
+    state = vec.reset()["state"].reshape(2, 4, 3)
+    np.testing.assert_allclose(state[:, :, 1:] * 20, [[[0, 0], [5, 5], [0, 5], [5, 0]]] * 2)
+    assert not np.allclose(vec.reset()["state"], state.reshape(2, -1))  # options are used once
+
+
+class RandomValidModel:
+    """Just enough of an SB3 model for evaluate_policy: random available actions."""
+
+    def __init__(self) -> None:
+        self.rng = np.random.default_rng(0)
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        return _random_valid(obs["action_mask"], self.rng), None
+
+
+def test_sb3_evaluate_policy_reads_monitor_episodes():
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    vec = make_team_vec_env("mattar/Navigation-3-v0", n_envs=4, seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # e.g. "not wrapped with a Monitor wrapper"
+        returns, lengths = evaluate_policy(RandomValidModel(), vec, n_eval_episodes=8, return_episode_rewards=True)
+    assert len(returns) == len(lengths) == 8
+    assert all(1 <= length <= 30 for length in lengths) and all(-30 <= r < 1 for r in returns)
