@@ -199,12 +199,13 @@ def _is_batched_task(env_id: str) -> bool:
     return entry is not None and isinstance(entry[0], type) and issubclass(entry[0], BatchedParallelEnv)
 
 
-def _single(env: TeamEnv, n_envs: int, seed: int | None, vec_env_cls: type[VecEnv] | None, what: str) -> VecEnv:
+def _single(env: gym.Env, n_envs: int, seed: int | None, vec_env_cls: type[VecEnv] | None, what: str) -> VecEnv:
     if n_envs != 1:
         raise ValueError(
             f"a {what} instance is one env, but n_envs={n_envs} was asked for: pass n_envs=1, or a task id to get copies"
         )
-    vec_env = (vec_env_cls or DummyVecEnv)([lambda: Monitor(env)])
+    monitored = env if isinstance(env, Monitor) else Monitor(env)  # Monitor writes the "episode" infos
+    vec_env = (vec_env_cls or DummyVecEnv)([lambda: monitored])
     if seed is not None:
         vec_env.seed(seed)
     return vec_env
