@@ -11,6 +11,7 @@ Ids: ``mattar/Spread-<N>-v0`` (N = 2..12, 15), ``mattar/Gather-<N>-v0`` (N = 2..
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Callable
 from typing import Any
 
@@ -101,7 +102,17 @@ def _register_all() -> None:
         )
 
 
+def _register_smax() -> None:
+    # the SMAX family (sb3_mattar/envs/smax.py, the `smax` extra) registers its own ids; its module
+    # imports no JAX, so this stays cheap
+    if importlib.util.find_spec("sb3_mattar.envs.smax") is not None:
+        from sb3_mattar.envs.smax import register_smax_envs
+
+        register_smax_envs()
+
+
 _register_all()
+_register_smax()
 
 __all__ = [
     "TASKS",
