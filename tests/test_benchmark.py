@@ -1,0 +1,300 @@
+"""The transfer benchmark runner: configuration, resumable grid, backends, tables, plots, JSON.
+
+Most tests drive the runner with small fake run functions (deterministic figures, no learning),
+so they check the plumbing exactly; ``test_real_tiny_transfer_end_to_end`` runs the real MATTAR
+on the tiny profile through the command line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import sys
+
+import numpy as np
+import pytest
+
+from sb3_mattar.benchmark import RunFailedError, RunSpec, rebuild_report, resolve_config, run_grid, transfer_benchmark
+from sb3_mattar.benchmark.cli import main, steps
+from sb3_mattar.benchmark.paper import paper_cell
+from sb3_mattar.benchmark.profiles import METHODS, task_label
+from sb3_mattar.benchmark.runs import methods_to_train
+from sb3_mattar.benchmark.suite import finetune_benchmark, transfer_specs
+from sb3_mattar.mattar.task_rep import TaskRepresentation
+
+CELL = re.compile(r"^(\d+\.\d+) ± (\d+\.\d+) / (?:(\d+\.\d+) ± (\d+\.\d+)|n/a)$")
+CALLS = "calls.log"
+
+
+# -- fake run functions (module level: worker processes and Ray import them) --------------------
+
+
+def _fake_metrics(rng: np.random.Generator) -> dict[str, float]:
+    return {
+        "success_rate": float(rng.uniform()),
+        "mean_return": float(rng.normal()),
+        "mean_length": float(rng.integers(5, 25)),
+    }
+
+
+def fake_transfer_run(spec: RunSpec, folder: str) -> dict:
+    """Deterministic figures from (method, seed); logs each call so tests can count them."""
+    rng = np.random.default_rng([spec.seed, list(METHODS).index(spec.method)])
+    tasks = [*spec.sources, *spec.unseen]
+    evals = {spec.method: {t: _fake_metrics(rng) for t in tasks}}
+    if spec.method == "mattar":
+        evals["zero_task_rep"] = {t: _fake_metrics(rng) for t in tasks}
+    reps = {}
+    if METHODS[spec.method].adapts:
+        for unseen in spec.unseen:
+            mu = rng.dirichlet(np.ones(len(spec.sources)))
+            errors = rng.uniform(size=len(spec.sources))
+            rep = TaskRepresentation(
+                unseen,
+                dict(zip(spec.sources, mu.tolist(), strict=True)),
+                rng.normal(size=4),
+                [1.0, 0.5],
+                dict(zip(spec.sources, errors.tolist(), strict=True)),
+            )
+            reps[unseen] = rep.to_dict()
+    n_points = max(1, spec.timesteps // max(1, spec.curve_every))
+    curve = {
+        "steps": [spec.curve_every * (k + 1) for k in range(n_points)],
+        "success": {s: rng.uniform(size=n_points).tolist() for s in spec.sources},
+    }
+    with open(os.path.join(folder, "model.zip"), "wb") as f:
+        f.write(b"not a model")
+    with open(os.path.join(folder, CALLS), "a") as f:
+        f.write(f"{spec.name}\n")
+    return {"eval": evals, "task_reps": reps, "curve": curve, "timing_s": {}}
+
+
+def failing_run(spec: RunSpec, folder: str) -> dict:
+    if spec.seed == 1:
+        raise RuntimeError("seed 1 is broken")
+    return fake_transfer_run(spec, folder)
+
+
+def fake_finetune_run(spec: RunSpec, folder: str) -> dict:
+    rng = np.random.default_rng([spec.seed, len(spec.method)])
+    target = spec.unseen[0]
+    if spec.method == "scratch_rep":
+        # stage 2 must receive the z that stage 1's fine-tuning run of the same seed inferred
+        assert spec.model_kwargs["task_z"] == [float(spec.seed)] * 4
+    rep = TaskRepresentation(target, {s: 1 / len(spec.sources) for s in spec.sources}, np.full(4, spec.seed)).to_dict()
+    curve = {"steps": [100, 200], "success": {target: rng.uniform(size=2).tolist()}}
+    zero_shot = None if spec.method == "scratch_no_rep" else _fake_metrics(rng)
+    return {
+        "curve": curve,
+        "task_rep": rep if spec.method == "finetune" else None,
+        "zero_shot": zero_shot,
+        "final": _fake_metrics(rng),
+    }
+
+
+# -- helpers ----------------------------------------------------------------------------------
+
+
+def tiny_config(**overrides) -> dict:
+    return resolve_config("spread", "tiny", command="test", **overrides)
+
+
+def table_rows(report: str) -> dict[str, list[str]]:
+    """Rows of the first Markdown table of the report (the transfer table): label -> cells."""
+    block = report.split("## Zero-shot success rate")[1].split("\n## ")[0]
+    lines = [line for line in block.splitlines() if line.startswith("|")]
+    rows = {}
+    for line in lines[3:]:  # group header, separator, task labels
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        rows[cells[0]] = cells[1:]
+    return rows
+
+
+def stored_results(out: str) -> list[dict]:
+    runs = os.path.join(out, "runs")
+    results = []
+    for name in sorted(os.listdir(runs)):
+        with open(os.path.join(runs, name, "result.json")) as f:
+            results.append(json.load(f))
+    return results
+
+
+def n_calls(out: str) -> int:
+    runs = os.path.join(out, "runs")
+    total = 0
+    for name in os.listdir(runs):
+        path = os.path.join(runs, name, CALLS)
+        if os.path.exists(path):
+            with open(path) as f:
+                total += len(f.read().split())
+    return total
+
+
+def check_transfer_outputs(out: str, config: dict) -> None:
+    """Every output file exists and every cell of every table parses; figures match the runs."""
+    for name in ("config.json", "report.md", "results.json"):
+        assert os.path.getsize(os.path.join(out, name)) > 0, name
+    with open(os.path.join(out, "report.md")) as f:
+        report = f.read()
+    rows = table_rows(report)
+    labels = [METHODS[m].label for m in config["methods"]]
+    assert list(rows) == labels
+    tasks = config["sources"] + config["unseen"]
+    results = stored_results(out)
+    for key, label in zip(config["methods"], labels, strict=True):
+        assert len(rows[label]) == len(tasks)
+        for task, cell in zip(tasks, rows[label], strict=True):
+            match = CELL.match(cell)
+            assert match, f"cell {cell!r} of row {label!r} does not parse"
+            ours = [r["figures"]["eval"][key][task]["success_rate"] for r in results if key in r["figures"]["eval"]]
+            assert float(match.group(1)) == pytest.approx(np.mean(ours), abs=0.005)
+            assert float(match.group(2)) == pytest.approx(np.std(ours), abs=0.005)
+            paper = paper_cell(config["family"], label, int(task_label(task)))
+            assert (match.group(3) is None) == (paper is None)
+            if paper:
+                assert float(match.group(3)) == pytest.approx(paper[0])
+    # Table 6 (mu) of MATTAR: one row per source, one number per unseen task; mu sums to 1 per seed
+    if "mattar" in config["methods"]:
+        mu_block = report.split("## Learned mu per unseen task (MATTAR")[1].split("\n## ")[0]
+        mu_rows = [line for line in mu_block.splitlines() if line.startswith("|")][2:]
+        assert len(mu_rows) == len(config["sources"])
+        for line in mu_rows:
+            for cell in [c.strip() for c in line.strip("|").split("|")][1:]:
+                assert re.match(r"^\d+\.\d+ ± \d+\.\d+$", cell), cell
+    for source in config["sources"]:
+        assert os.path.getsize(os.path.join(out, f"learning_curves_{task_label(source)}.png")) > 1000
+    with open(os.path.join(out, "results.json")) as f:
+        data = json.load(f)
+    assert data["config"] == config
+    assert set(data["versions"]) >= {"sb3_mattar", "torch", "stable-baselines3", "gymnasium", "pettingzoo", "numpy"}
+    assert data["wall_time_s"] is None or data["wall_time_s"] >= 0
+    assert len(data["runs"]) == len(transfer_specs(config))
+    for result in results:
+        assert result["complete"] and result["spec"]["timesteps"] == config["timesteps"]
+        assert os.path.exists(
+            os.path.join(out, "runs", f"{result['spec']['method']}_seed{result['spec']['seed']}", "model.zip")
+        )
+
+
+# -- tests ------------------------------------------------------------------------------------
+
+
+def test_config_resolution_and_errors():
+    config = tiny_config()
+    assert config["sources"] == ["mattar/Spread-2-v0", "mattar/Spread-4-v0"]
+    assert config["unseen"] == ["mattar/Spread-3-v0"]
+    assert config["seeds"] == 1
+    paper = resolve_config("gather", "paper", timesteps=12_345, command="x")
+    assert paper["unseen"] == ["mattar/Gather-3-v0", "mattar/Gather-5-v0", "mattar/Gather-10-v0", "mattar/Gather-15-v0"]
+    assert (paper["timesteps"], paper["seeds"], paper["adapt_steps"], paper["eval_episodes"]) == (12_345, 5, 50_000, 32)
+    nav = resolve_config("navigation", "quick", command="x")
+    assert len(nav["sources"]) == 8 and nav["unseen"] == ["mattar/Navigation-unseen-3-v0"]
+    with pytest.raises(ValueError, match="unknown task family 'spred'"):
+        resolve_config("spred", "tiny")
+    with pytest.raises(ValueError, match="unknown profile"):
+        resolve_config("spread", "huge")
+    with pytest.raises(ValueError, match="both source and unseen"):
+        resolve_config("spread", "tiny", sources=["2", "3"], unseen=["3"])
+    assert steps("2e6") == 2_000_000 and steps("50000") == 50_000
+    with pytest.raises(Exception, match="whole number"):
+        steps("1.5")
+    # 0 task rep. is the trained MATTAR model fed z = 0: it adds no training run of its own
+    assert methods_to_train(["mattar", "zero_task_rep", "no_task_rep"]) == ["mattar", "no_task_rep"]
+    assert methods_to_train(["0 task rep."]) == ["mattar"]
+
+
+def test_transfer_grid_tables_and_resume(tmp_path):
+    out = str(tmp_path / "spread")
+    config = tiny_config(seeds=2)
+    transfer_benchmark(out, config, run_fn=fake_transfer_run, progress=False)
+    check_transfer_outputs(out, config)
+    assert n_calls(out) == 4  # 2 trained methods x 2 seeds
+    with open(os.path.join(out, "report.md")) as f:
+        first = f.read()
+
+    # rerun: every run finished, nothing is run again, the report is the same
+    transfer_benchmark(out, config, run_fn=fake_transfer_run, progress=False)
+    assert n_calls(out) == 4
+    # a deleted run is run again, alone
+    os.remove(os.path.join(out, "runs", "mattar_seed1", "result.json"))
+    transfer_benchmark(out, config, run_fn=fake_transfer_run, progress=False)
+    assert n_calls(out) == 5
+    with open(os.path.join(out, "report.md")) as f:
+        assert f.read() == first
+    # the report rebuilds from the stored runs alone
+    os.remove(os.path.join(out, "report.md"))
+    rebuild_report(out)
+    with open(os.path.join(out, "report.md")) as f:
+        assert f.read() == first
+    # a different budget in the same folder is refused rather than mixed into one table
+    with pytest.raises(ValueError, match="another configuration"):
+        transfer_benchmark(out, tiny_config(seeds=2, timesteps=999), run_fn=fake_transfer_run, progress=False)
+
+
+def test_failed_run_does_not_lose_the_others(tmp_path):
+    out = str(tmp_path / "fail")
+    with pytest.raises(RunFailedError, match="seed 1 is broken"):
+        transfer_benchmark(out, tiny_config(seeds=2, methods=["mattar"]), run_fn=failing_run, progress=False)
+    assert os.path.exists(os.path.join(out, "runs", "mattar_seed0", "result.json"))
+    assert not os.path.exists(os.path.join(out, "runs", "mattar_seed1", "result.json"))
+
+
+def test_parallel_processes_match_sequential(tmp_path):
+    config = tiny_config(seeds=2)
+    tables = {}
+    for n_jobs in (1, 2):
+        out = str(tmp_path / f"jobs{n_jobs}")
+        transfer_benchmark(out, config, n_jobs=n_jobs, run_fn=fake_transfer_run, progress=False)
+        check_transfer_outputs(out, config)
+        with open(os.path.join(out, "report.md")) as f:
+            tables[n_jobs] = f.read()
+    assert tables[1] == tables[2]
+    with pytest.raises(ValueError, match="n_jobs must be an int >= 1"):
+        run_grid(transfer_specs(config), str(tmp_path / "x"), fake_transfer_run, n_jobs=0)
+
+
+def test_ray_backend_matches_local(tmp_path):
+    ray = pytest.importorskip("ray", reason="ray is an optional extra (pip install ray)")
+    # Ray workers import this test module by value, not from a path they may not have.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    config = tiny_config(seeds=2)
+    reports = {}
+    for backend in ("local", "ray"):
+        out = str(tmp_path / backend)
+        transfer_benchmark(out, config, backend=backend, run_fn=fake_transfer_run, progress=False)
+        check_transfer_outputs(out, config)
+        assert n_calls(out) == 4  # the worker's files came back into the run folders
+        with open(os.path.join(out, "report.md")) as f:
+            reports[backend] = f.read()
+    assert reports["ray"] == reports["local"]
+
+
+def test_finetune_two_stages(tmp_path):
+    out = str(tmp_path / "ft")
+    config = {**resolve_config("spread", "tiny", seeds=2, command="test"), "init_from": None}
+    data = finetune_benchmark(out, config, run_fn=fake_finetune_run, progress=False)
+    assert set(data["summary"]) == {"finetune", "scratch_no_rep", "scratch_rep"}
+    assert data["summary"]["scratch_no_rep"]["zero_shot"]["n"] == 0
+    with open(os.path.join(out, "finetune_report.md")) as f:
+        lines = [line for line in f.read().splitlines() if line.startswith("| ") and "±" in line]
+    assert len(lines) == 3
+    assert os.path.getsize(os.path.join(out, "finetune_3.png")) > 1000
+    assert len(data["runs"]) == 6
+
+
+def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
+    """The acceptance test: the real MATTAR, the tiny profile, through the command line."""
+    out = str(tmp_path / "tiny")
+    assert main(["transfer", "--profile", "tiny", "--family", "spread", "--out", out, "--no-progress"]) == 0
+    with open(os.path.join(out, "config.json")) as f:
+        config = json.load(f)
+    check_transfer_outputs(out, config)
+    assert "Zero-shot success rate" in capsys.readouterr().out
+    for result in stored_results(out):
+        assert result["figures"]["num_timesteps"] >= config["timesteps"]
+        curve = result["figures"]["curve"]
+        assert curve["steps"] and curve["steps"][-1] >= config["timesteps"]
+        if result["spec"]["method"] == "mattar":
+            mu = result["figures"]["task_reps"][config["unseen"][0]]["weights"]
+            assert set(mu) == set(config["sources"]) and sum(mu.values()) == pytest.approx(1.0, abs=1e-4)
