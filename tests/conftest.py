@@ -31,7 +31,12 @@ class MockTeamEnv(gym.Env):
     """
 
     def __init__(
-        self, n_agents: int = 2, size: int | None = None, episode_limit: int = 10, n_enemies: int = 0, task_id: str | None = None
+        self,
+        n_agents: int = 2,
+        size: int | None = None,
+        episode_limit: int = 10,
+        n_enemies: int = 0,
+        task_id: str | None = None,
     ):
         size = size or max(3, int(np.ceil(np.sqrt(2 * n_agents + n_enemies))) + 1)
         self.n_agents, self.size, self.episode_limit, self.n_enemies = n_agents, size, episode_limit, n_enemies
@@ -119,7 +124,7 @@ def make_mock_vec_env(n_envs: int = 2, **kwargs: Any) -> DummyVecEnv:
     return DummyVecEnv([lambda: Monitor(MockTeamEnv(**kwargs)) for _ in range(n_envs)])
 
 
-@pytest.fixture(autouse=True)
+@pytest.fixture(autouse=True, scope="session")
 def _single_thread():
     # the CI machine has 2 shared cores: one torch thread avoids oversubscription and keeps runs reproducible
     threads = th.get_num_threads()

@@ -1,0 +1,91 @@
+"""Save / load in SB3's zip format: parameters, target networks, optimizer, task registry, replay buffers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_mattar import MATTAR
+from sb3_mattar.common.vec_env import get_layout, make_team_vec_env
+
+FAST = {"n_envs": 2, "batch_size": 4, "buffer_size": 50, "target_update_interval": 10, "seed": 0}
+
+
+def state_dicts_equal(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(th.equal(a[k], b[k]) for k in a)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    model = MATTAR("PINPolicy", ["mattar/Spread-2-v0", "mattar/Spread-3-v0"], **FAST)
+    model.learn(400)
+    # an adapted (non-source) task must survive saving too
+    layout = get_layout(make_team_vec_env("mattar/Spread-5-v0"))
+    model.register_task("mattar/Spread-5-v0", np.full(32, 0.1, dtype=np.float32), layout=layout)
+    path = tmp_path_factory.mktemp("model") / "mattar.zip"
+    model.save(path)
+    return model, path
+
+
+def test_parameters_and_registry_round_trip(trained):
+    model, path = trained
+    loaded = MATTAR.load(path)
+    assert state_dicts_equal(model.policy.state_dict(), loaded.policy.state_dict())
+    # the target networks are part of the policy and differ from the online ones after training
+    assert any("agent_net_target" in k for k in loaded.policy.state_dict())
+    opt_a, opt_b = model.policy.optimizer.state_dict(), loaded.policy.optimizer.state_dict()
+    assert len(opt_a["state"]) == len(opt_b["state"]) > 0
+    for k in opt_a["state"]:
+        for name, value in opt_a["state"][k].items():
+            assert th.equal(th.as_tensor(value), th.as_tensor(opt_b["state"][k][name]))
+    assert loaded.task_ids == model.task_ids
+    for task_id in model.task_ids:
+        a, b = model.get_task(task_id), loaded.get_task(task_id)
+        np.testing.assert_array_equal(a.z, b.z)
+        assert a.layout == b.layout and a.is_source == b.is_source
+    assert loaded.num_timesteps == model.num_timesteps
+
+
+def test_same_deterministic_actions_after_load(trained):
+    model, path = trained
+    loaded = MATTAR.load(path)
+    for task_id in ("mattar/Spread-2-v0", "mattar/Spread-3-v0", "mattar/Spread-5-v0"):
+        env = make_team_vec_env(task_id, n_envs=4, seed=11)
+        obs, state_a, state_b = env.reset(), None, None
+        for _ in range(10):
+            act_a, state_a = model.predict(obs, state_a, deterministic=True, task_id=task_id)
+            act_b, state_b = loaded.predict(obs, state_b, deterministic=True, task_id=task_id)
+            np.testing.assert_array_equal(act_a, act_b)
+            obs, *_ = env.step(act_a)
+    kwargs = {"n_episodes": 4, "seed": 5}
+    assert model.evaluate("mattar/Spread-2-v0", **kwargs) == loaded.evaluate("mattar/Spread-2-v0", **kwargs)
+
+
+def test_load_without_env_cannot_learn_but_with_env_can(trained):
+    _, path = trained
+    loaded = MATTAR.load(path)
+    with pytest.raises(ValueError, match="no training task"):
+        loaded.learn(10)
+    # continue on the same sources, and on a new team size of the family (a new source, z orthogonal)
+    resumed = MATTAR.load(path, env=["mattar/Spread-2-v0", "mattar/Spread-4-v0"])
+    before = {k: v.clone() for k, v in resumed.policy.state_dict().items()}
+    resumed.learn(200, reset_num_timesteps=False)
+    assert not state_dicts_equal(before, resumed.policy.state_dict())
+    assert resumed.get_task("mattar/Spread-4-v0").is_source
+    zs = np.stack([resumed.get_task(t).z for t in resumed.source_task_ids])
+    np.testing.assert_allclose(zs @ zs.T, np.eye(len(zs)), atol=1e-5)
+
+
+def test_replay_buffer_round_trip(trained, tmp_path):
+    model, _ = trained
+    model.save_replay_buffer(tmp_path / "buffers.pkl")
+    fresh = MATTAR("PINPolicy", ["mattar/Spread-2-v0", "mattar/Spread-3-v0"], **FAST)
+    fresh.load_replay_buffer(tmp_path / "buffers.pkl")
+    for task_id in model.training_task_ids:
+        a, b = model.get_task_buffer(task_id), fresh.get_task_buffer(task_id)
+        assert len(a) == len(b) > 0 and a.pos == b.pos
+        for key in a.data:
+            np.testing.assert_array_equal(a.data[key], b.data[key])
+    fresh.learn(50)  # trains from the loaded episodes
+    assert fresh._n_updates > 0
