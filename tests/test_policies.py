@@ -10,7 +10,7 @@ import torch as th
 from conftest import MockTeamEnv
 
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
-from sb3_mattar.mattar.policies import PINPolicy, attention_pool
+from sb3_mattar.mattar.policies import PINPolicy, attention_pool, self_attention_mean
 
 
 def make_policy(env: MockTeamEnv, **kwargs) -> PINPolicy:
@@ -39,17 +39,23 @@ def random_obs(env: MockTeamEnv, batch: int, steps: int, seed: int = 0) -> tuple
 def test_attention_pool_matches_softmax_attention():
     th.manual_seed(0)
     d, n_ent = 8, 5
-    query, entities = th.randn(4, 3, d), th.randn(4, n_ent, d)
+    query, entities = th.randn(4, d), th.randn(4, n_ent, d)
     mask = th.tensor([[1, 1, 0, 1, 0]] * 4, dtype=th.bool)
-    key, value = th.nn.Linear(d, d, bias=False), th.nn.Linear(d, d, bias=False)
+    q_proj, key, value = (th.nn.Linear(d, d, bias=False) for _ in range(3))
     ours = value(attention_pool(query, entities, mask, key))
-    scores = query @ key(entities).transpose(-1, -2) / math.sqrt(d)
-    weights = th.softmax(scores.masked_fill(~mask[:, None], -math.inf), dim=-1)
-    reference = weights @ value(entities)
+    scores = (query.unsqueeze(-2) @ key(entities).transpose(-1, -2)).squeeze(-2) / math.sqrt(d)
+    weights = th.softmax(scores.masked_fill(~mask, -math.inf), dim=-1)
+    reference = (weights.unsqueeze(-1) * value(entities)).sum(-2)
     assert th.allclose(ours, reference, atol=1e-5)
     # nothing present: zero, not NaN
     empty = attention_pool(query, entities, th.zeros_like(mask), key)
     assert th.equal(empty, th.zeros_like(empty))
+    # self-attention averaged over the present entities
+    ours = value(self_attention_mean(entities, mask, q_proj, key))
+    scores = q_proj(entities) @ key(entities).transpose(-1, -2) / math.sqrt(d)
+    attended = th.softmax(scores.masked_fill(~mask[:, None], -math.inf), dim=-1) @ value(entities)
+    reference = attended[mask.nonzero(as_tuple=True)].view(4, 3, d).mean(1)
+    assert th.allclose(ours, reference, atol=1e-5)
 
 
 @pytest.mark.parametrize("n_enemies", [0, 2])

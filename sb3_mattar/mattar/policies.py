@@ -87,25 +87,42 @@ def _present(tokens: th.Tensor) -> th.Tensor:
 
 
 def attention_pool(query: th.Tensor, entities: th.Tensor, mask: th.Tensor, key: nn.Linear) -> th.Tensor:
-    """The attention-weighted sum of entity embeddings, ``sum_j softmax_j(q . W_k e_j / sqrt(d_k)) e_j``.
+    """One query attending over entities: ``sum_j softmax_j(q . W_k e_j / sqrt(d_k)) e_j``.
 
     Scaled dot-product attention with linear keys and values, ``softmax(q K^T / sqrt(d_k)) V`` with
     ``K = E W_k^T`` and ``V = E W_v^T``, equals ``W_v`` applied to this sum. Folding ``W_k`` into the
-    query and ``W_v`` after the sum projects one vector per query instead of one per entity, and
-    elementwise products replace tiny batched matmuls: several times faster on CPU, same function.
-    Absent entities get no weight; with none present the sum is zero.
+    query and applying ``W_v`` after the sum projects one vector per query instead of one per
+    entity, and an elementwise product replaces a batch of tiny matmuls: several times faster on
+    CPU, the same function. Absent entities get no weight; with none present the sum is zero.
 
-    :param query: ``[..., Q, d]`` (queries already projected by ``W_q``).
+    :param query: ``[..., d]`` (already projected by ``W_q``).
     :param entities: ``[..., N, d]`` entity embeddings.
     :param mask: ``[..., N]`` bool, True where the entity is present.
     :param key: the key projection ``W_k`` (no bias).
-    :return: ``[..., Q, d]``
+    :return: ``[..., d]``
     """
-    qk = query @ key.weight  # (W_k^T q) per query
-    scores = (qk.unsqueeze(-2) * entities.unsqueeze(-3)).sum(-1) / math.sqrt(query.shape[-1])
-    mask = mask.unsqueeze(-2)
+    qk = query @ key.weight  # W_k^T q
+    scores = (qk.unsqueeze(-2) * entities).sum(-1) / math.sqrt(query.shape[-1])
     weights = th.softmax(scores.masked_fill(~mask, _MASKED), dim=-1) * mask
-    return (weights.unsqueeze(-1) * entities.unsqueeze(-3)).sum(-2)
+    return (weights.unsqueeze(-1) * entities).sum(-2)
+
+
+def self_attention_mean(entities: th.Tensor, mask: th.Tensor, query: nn.Linear, key: nn.Linear) -> th.Tensor:
+    """Self-attention over entities, averaged over the present ones (before ``W_v``, as :func:`attention_pool`).
+
+    ``mean_i sum_j a_ij e_j = sum_j c_j e_j`` with ``c_j = mean_i a_ij``: one ``[N, N]`` score matrix
+    per sample and no ``[N, N, d]`` tensor, so the cost stays small for large teams.
+
+    :param entities: ``[..., N, d]``; ``mask``: ``[..., N]`` bool.
+    :return: ``[..., d]`` (zero when no entity is present)
+    """
+    qk = query(entities) @ key.weight
+    scores = qk @ entities.transpose(-1, -2) / math.sqrt(entities.shape[-1])
+    mask_f = mask.to(entities.dtype)
+    weights = th.softmax(scores.masked_fill(~mask.unsqueeze(-2), _MASKED), dim=-1) * mask_f.unsqueeze(-2)
+    row_weight = mask_f / mask_f.sum(-1, keepdim=True).clamp(min=1.0)
+    coef = (weights * row_weight.unsqueeze(-1)).sum(-2)
+    return (coef.unsqueeze(-1) * entities).sum(-2)
 
 
 class EntityEncoder(nn.Module):
@@ -177,7 +194,7 @@ class AgentNetwork(nn.Module):
         e_own = self.own(th.cat([own, glob], dim=-1) if layout.obs_global else own)
         if self.has_entities:
             e_ent, present = self.entities(groups, layout.obs_groups)
-            pooled = attention_pool(self.query(e_own).unsqueeze(-2), e_ent, present, self.key).squeeze(-2)
+            pooled = attention_pool(self.query(e_own), e_ent, present, self.key)
             h = self.value(pooled)
         else:
             h = th.zeros_like(e_own)
@@ -253,9 +270,7 @@ class AttentionMixer(nn.Module):
             e_ent = th.cat([e_ent, self.global_token(glob).unsqueeze(-2)], dim=-2)
             present = th.cat([present, th.ones_like(present[..., :1])], dim=-1)
         # self-attention over the state tokens, then the mean over present tokens; W_v commutes with both
-        attended = attention_pool(self.query(e_ent), e_ent, present, self.key)
-        weight = present.unsqueeze(-1).to(attended.dtype)
-        h_state = self.value((attended * weight).sum(-2) / weight.sum(-2).clamp(min=1.0))
+        h_state = self.value(self_attention_mean(e_ent, present, self.query, self.key))
         # the agent group's tokens: their slice of the concatenated entity embeddings
         start = 0
         for g in layout.state_groups:

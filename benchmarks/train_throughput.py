@@ -1,0 +1,93 @@
+"""Training throughput of MATTAR: env-steps/s during ``learn()`` (updates included) and ms per update.
+
+One gradient step on a batch of 32 episodes per collected episode (``gradient_steps=1``,
+``batch_size=32``), GRU agent, on ``mattar/MPESpread-3-v0`` and ``mattar/Spread-4-v0``.
+
+    python benchmarks/train_throughput.py                # both tasks, 1 and 2 torch threads
+    python benchmarks/train_throughput.py --steps 20000 --threads 1
+
+Prints the figures and writes ``benchmarks/results/train_throughput.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import torch as th
+
+from sb3_mattar import MATTAR
+
+TASKS = ("mattar/MPESpread-3-v0", "mattar/Spread-4-v0")
+
+
+def measure(task: str, threads: int, steps: int, n_envs: int, n_updates: int, seed: int = 0) -> dict:
+    th.set_num_threads(threads)
+    model = MATTAR("PINPolicy", task, n_envs=n_envs, batch_size=32, gradient_steps=1.0, seed=seed)
+    # warm up: fill the buffer past one batch (training starts at 32 episodes), then time
+    limit = model.get_task(task).episode_limit
+    model.learn(40 * limit, reset_num_timesteps=True)
+    start = time.perf_counter()
+    model.train(n_updates)
+    ms_per_update = (time.perf_counter() - start) / n_updates * 1000
+
+    updates_before, steps_before = model._n_updates, model.num_timesteps
+    start = time.perf_counter()
+    model.learn(steps, reset_num_timesteps=False)
+    elapsed = time.perf_counter() - start
+    n_steps = model.num_timesteps - steps_before
+    n_updates_learn = model._n_updates - updates_before
+    episodes = len(model.ep_info_buffer) and sum(ep["l"] for ep in model.ep_info_buffer) / len(model.ep_info_buffer)
+    return {
+        "task": task,
+        "torch_threads": threads,
+        "n_envs": n_envs,
+        "env_steps_per_s": round(n_steps / elapsed, 1),
+        "ms_per_update": round(ms_per_update, 2),
+        "updates_during_learn": n_updates_learn,
+        "env_steps_during_learn": n_steps,
+        "updates_per_episode": round(n_updates_learn / max(1, n_steps / max(episodes, 1)), 3),
+        "mean_episode_length": round(float(episodes), 1),
+        "learn_seconds": round(elapsed, 2),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS))
+    parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--steps", type=int, default=10_000, help="env steps timed inside learn()")
+    parser.add_argument("--n-envs", type=int, default=8)
+    parser.add_argument("--updates", type=int, default=50, help="updates timed alone for ms per update")
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "train_throughput.json"))
+    args = parser.parse_args()
+
+    results = []
+    for task in args.tasks:
+        for threads in args.threads:
+            r = measure(task, threads, args.steps, args.n_envs, args.updates)
+            results.append(r)
+            print(
+                f"{task:24s} threads={threads} n_envs={r['n_envs']}: {r['env_steps_per_s']:8.1f} env-steps/s in learn(), "
+                f"{r['ms_per_update']:6.2f} ms/update, {r['updates_per_episode']} updates/episode",
+                flush=True,
+            )
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    payload = {
+        "benchmark": "train_throughput",
+        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "load_avg": load},
+        "torch": th.__version__,
+        "settings": {"batch_size": 32, "gradient_steps_per_episode": 1.0, "agent": "GRU 64", "steps": args.steps},
+        "results": results,
+    }
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(payload, f, indent=2)
+    print(f"saved {args.out}")
+
+
+if __name__ == "__main__":
+    main()
