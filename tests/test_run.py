@@ -178,6 +178,9 @@ def test_evaluate_with_a_given_z_on_an_unregistered_env():
         model.evaluate("mattar/Spread-5-v0", n_episodes=2)
     result = model.evaluate("mattar/Spread-5-v0", n_episodes=2, z=np.zeros(32, dtype=np.float32))
     assert result["n_episodes"] == 2
+    # a VecEnv of a registered task: its task id comes from the env
+    result = model.evaluate(make_team_vec_env("mattar/Spread-2-v0", n_envs=2, seed=0), n_episodes=3)
+    assert result["task_id"] == "mattar/Spread-2-v0" and result["n_episodes"] == 3
 
 
 # -- bad input -------------------------------------------------------------------------------------

@@ -70,7 +70,7 @@ def test_load_without_env_cannot_learn_but_with_env_can(trained):
     # continue on the same sources, and on a new team size of the family (a new source, z orthogonal)
     resumed = MATTAR.load(path, env=["mattar/Spread-2-v0", "mattar/Spread-4-v0"])
     before = {k: v.clone() for k, v in resumed.policy.state_dict().items()}
-    resumed.learn(200, reset_num_timesteps=False)
+    resumed.learn(500, reset_num_timesteps=False)
     assert not state_dicts_equal(before, resumed.policy.state_dict())
     assert resumed.get_task("mattar/Spread-4-v0").is_source
     zs = np.stack([resumed.get_task(t).z for t in resumed.source_task_ids])

@@ -496,11 +496,13 @@ class MATTAR(BaseAlgorithm):
 
     def _after_episodes(self, n_episodes: int) -> None:
         """Gradient steps owed for ``n_episodes`` new episodes, then the target update schedule."""
-        self._gradient_step_debt += n_episodes * self.gradient_steps
-        n_steps = int(self._gradient_step_debt)
-        if n_steps > 0 and any(r.buffer.can_sample(self.batch_size) for r in self._runners.values()):
-            self._gradient_step_debt -= n_steps
-            self.train(n_steps)
+        # training starts once a buffer holds a batch; episodes before that owe no updates
+        if any(r.buffer.can_sample(self.batch_size) for r in self._runners.values()):
+            self._gradient_step_debt += n_episodes * self.gradient_steps
+            n_steps = int(self._gradient_step_debt)
+            if n_steps > 0:
+                self._gradient_step_debt -= n_steps
+                self.train(n_steps)
         self._episodes_since_target_update += n_episodes
         if self._episodes_since_target_update >= self.target_update_interval:
             self._episodes_since_target_update %= self.target_update_interval
