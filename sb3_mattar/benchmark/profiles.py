@@ -153,7 +153,15 @@ PROFILES: dict[str, Profile] = {
             finetune_steps=1_000,
             max_sources=2,
             max_unseen=1,
-            model_kwargs={},
+            # a small phase 1, small batches and buffers: seconds per run, not minutes
+            model_kwargs={
+                "n_envs": 4,
+                "batch_size": 8,
+                "buffer_size": 200,
+                "exploration_steps": 1_000,
+                "repr_steps": 500,
+                "target_update_interval": 20,
+            },
             note="tiny: a smoke test (CI); its figures mean nothing.",
         ),
         Profile(

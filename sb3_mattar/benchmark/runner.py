@@ -67,11 +67,18 @@ def _local_results(
     run_fn: RunFn, todo: Sequence[tuple[RunSpec, str]], n_jobs: int
 ) -> Iterator[tuple[RunSpec, dict[str, Any] | BaseException]]:
     if n_jobs == 1:
-        for spec, folder in todo:
-            try:
-                yield spec, execute(run_fn, spec, folder)
-            except Exception as error:  # keep going: one broken run must not lose the others
-                yield spec, error
+        import torch as th
+
+        threads = th.get_num_threads()
+        th.set_num_threads(1)  # small networks: one thread is faster, and never oversubscribes a shared machine
+        try:
+            for spec, folder in todo:
+                try:
+                    yield spec, execute(run_fn, spec, folder)
+                except Exception as error:  # keep going: one broken run must not lose the others
+                    yield spec, error
+        finally:
+            th.set_num_threads(threads)
         return
     context = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(max_workers=n_jobs, mp_context=context, initializer=_init_worker) as pool:

@@ -117,6 +117,11 @@ def register_z(model: Any, task: str, z: Sequence[float]) -> None:
         vec_env.close()
 
 
+def _z_if_unknown(model: Any, task: str) -> np.ndarray | None:
+    """None for a task the model knows (its own z is used), else a zero z so evaluate() accepts it."""
+    return None if task in model.task_ids else np.zeros(model.task_rep_dim, dtype=np.float32)
+
+
 # -- transfer (Section 4.1) ----------------------------------------------------------------------
 
 
@@ -150,9 +155,10 @@ def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
 
     start = time.perf_counter()
     tasks = list(spec.sources) + list(spec.unseen)
-    evals = {method.key: {t: evaluate_task(model, t, spec.eval_episodes, eval_seed) for t in tasks}}
+    zero = np.zeros(model.task_rep_dim, dtype=np.float32)
+    # Without task representation an unseen task is evaluated as it is; the policy ignores z.
+    evals = {method.key: {t: evaluate_task(model, t, spec.eval_episodes, eval_seed, z=_z_if_unknown(model, t)) for t in tasks}}
     if method.key == "mattar":
-        zero = np.zeros(model.task_rep_dim, dtype=np.float32)
         evals["zero_task_rep"] = {t: evaluate_task(model, t, spec.eval_episodes, eval_seed, z=zero) for t in tasks}
     timing["eval"] = time.perf_counter() - start
     return {
