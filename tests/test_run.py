@@ -13,7 +13,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import KVWriter, Logger
 
 from sb3_mattar import MATTAR, LayoutError
-from sb3_mattar.common.vec_env import make_team_vec_env
+from sb3_mattar.common.vec_env import get_layout, make_team_vec_env
 
 # small and fast: a few hundred steps, tiny batches
 FAST = {"n_envs": 2, "batch_size": 4, "buffer_size": 50, "target_update_interval": 10, "seed": 0}
@@ -212,3 +212,24 @@ def test_predict_with_a_wrong_observation_shape():
         model.predict({**obs, "obs": obs["obs"][..., :-1]}, task_id="mattar/Spread-2-v0")
     with pytest.raises(ValueError, match="observation dict"):
         model.predict(obs["obs"])
+
+
+def test_fine_tune_an_adapted_task_keeps_its_z():
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **FAST)
+    layout = get_layout(make_team_vec_env("mattar/Spread-3-v0"))
+    z = np.linspace(-1, 1, 32).astype(np.float32)
+    model.register_task("mattar/Spread-3-v0", z, layout=layout)
+    model.learn(300, env="mattar/Spread-3-v0")
+    assert model.training_task_ids == ["mattar/Spread-3-v0"]
+    info = model.get_task("mattar/Spread-3-v0")
+    assert not info.is_source
+    np.testing.assert_array_equal(info.z, z)
+    assert len(model.get_task_buffer("mattar/Spread-3-v0")) > 0
+
+
+def test_sources_added_later_stay_orthonormal_without_a_seed():
+    model = MATTAR("PINPolicy", ["mattar/Spread-2-v0", "mattar/Spread-3-v0"], **{**FAST, "seed": None})
+    model.set_env(["mattar/Spread-4-v0"])
+    zs = np.stack([model.get_task(t).z for t in model.source_task_ids])
+    assert zs.shape == (3, 32)
+    np.testing.assert_allclose(zs @ zs.T, np.eye(3), atol=1e-5)

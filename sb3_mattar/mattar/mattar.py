@@ -190,6 +190,8 @@ class MATTAR(BaseAlgorithm):
         self.env_kwargs = env_kwargs
         # the task registry: task id -> TaskInfo (saved); sources keep their z for good
         self.task_registry: dict[str, TaskInfo] = {}
+        # one seed for the source z basis, drawn once even without a seed, so later sources stay orthogonal
+        self.z_seed = seed if seed is not None else int(np.random.SeedSequence().entropy % (2**32))
         self.model_layout: EntityLayout | None = None
         self.representation_ready = False
         self.current_task: str | None = None
@@ -252,6 +254,11 @@ class MATTAR(BaseAlgorithm):
         envs = list(env) if isinstance(env, (list, tuple)) else [env]
         if not envs:
             raise ValueError("need at least one source task, got an empty list")
+        if len(envs) > self.task_rep_dim:
+            raise ValueError(
+                f"{len(envs)} source tasks but task_rep_dim={self.task_rep_dim}: orthogonal task representations "
+                "need task_rep_dim >= number of sources"
+            )
         runners: dict[str, TaskRunner] = {}
         for k, task in enumerate(envs):
             seed = None if self.seed is None else self.seed + 1000 * k
@@ -261,7 +268,7 @@ class MATTAR(BaseAlgorithm):
                 raise ValueError(f"task {task_id!r} appears twice among the training tasks")
             layout = task_layout(vec_env)
             self._check_layout(layout, task_id)
-            info = self.task_registry.get(task_id) or self._new_source(task_id, layout, n_new=len(envs))
+            info = self.task_registry.get(task_id) or self._new_source(task_id, layout)
             info.layout, info.episode_limit = layout, task_episode_limit(vec_env)
             self.task_registry[task_id] = info
             buffer = EpisodeBuffer(layout, info.episode_limit, self.buffer_size, vec_env.num_envs, np.dtype(self.obs_dtype))
@@ -291,16 +298,15 @@ class MATTAR(BaseAlgorithm):
                 "layout the mixer cannot change team size"
             )
 
-    def _new_source(self, task_id: str, layout: EntityLayout, n_new: int) -> TaskInfo:
-        """A new source task with the next Gram-Schmidt z (the first k rows do not depend on how many follow)."""
+    def _new_source(self, task_id: str, layout: EntityLayout) -> TaskInfo:
+        """A new source task with the next row of one fixed Gram-Schmidt basis, so all sources stay orthonormal."""
         index = sum(info.is_source for info in self.task_registry.values())
-        n_total = max(index + 1, n_new)
-        if n_total > self.task_rep_dim:
+        if index >= self.task_rep_dim:
             raise ValueError(
-                f"{n_total} source tasks but task_rep_dim={self.task_rep_dim}: orthogonal task representations "
+                f"{index + 1} source tasks but task_rep_dim={self.task_rep_dim}: orthogonal task representations "
                 "need task_rep_dim >= number of sources"
             )
-        z = orthonormal_representations(self.task_rep_dim, self.task_rep_dim, seed=self.seed)[index]
+        z = orthonormal_representations(self.task_rep_dim, self.task_rep_dim, seed=self.z_seed)[index]
         return TaskInfo(task_id=task_id, layout=layout, z=z, is_source=True)
 
     # -- task registry -------------------------------------------------------------------------
@@ -382,6 +388,7 @@ class MATTAR(BaseAlgorithm):
         tb_log_name: str = "MATTAR",
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
+        env: Any = None,
     ) -> SelfMATTAR:
         """Train the policy on the source tasks for ``total_timesteps`` env steps (over all tasks).
 
@@ -395,7 +402,11 @@ class MATTAR(BaseAlgorithm):
         :param tb_log_name: TensorBoard run name.
         :param reset_num_timesteps: reset the step counter (and the envs).
         :param progress_bar: show SB3's progress bar.
+        :param env: train on these tasks from now on (see :meth:`set_env`; e.g. fine-tuning an adapted
+            task with its z fixed).
         """
+        if env is not None:
+            self.set_env(env)
         if not self._runners:
             raise ValueError("no training task: pass env= to MATTAR.load(), or call set_env(), before learn()")
         if self.use_task_rep and not self.representation_ready:
