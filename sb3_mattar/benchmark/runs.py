@@ -100,8 +100,7 @@ def adapt(model: Any, task: str, spec: RunSpec) -> dict[str, Any]:
 
 def learn_on(model: Any, task: str, steps: int, callback: BaseCallback) -> None:
     """Fine-tune ``model`` on ``task`` for ``steps`` env steps, the task's z fixed (paper Section 4.2)."""
-    model.set_env(task)  # a task registered by adapt() keeps its z
-    model.learn(steps, callback=callback)
+    model.learn(steps, callback=callback, env=task)  # a task registered by adapt() keeps its z
 
 
 def register_z(model: Any, task: str, z: Sequence[float]) -> None:
@@ -218,6 +217,7 @@ def finetune_run(spec: RunSpec, folder: str) -> dict[str, Any]:
         # The sources only give the model its architecture and registry; nothing is trained on them.
         model = new_model(spec.sources, METHODS["mattar"], plain)
         register_z(model, target, task_z)
+        model.representation_ready = True  # z is given: no phase 1 (explainer) for this policy
     else:
         raise ValueError(f"unknown fine-tuning variant {spec.method!r}: expected finetune, scratch_no_rep or scratch_rep")
     timing["setup"] = time.perf_counter() - start
