@@ -12,8 +12,6 @@ matplotlib.use("Agg")  # files only; never needs a display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sb3_mattar.benchmark.profiles import task_label  # noqa: E402
-
 
 def aligned_curves(curves: Sequence[dict[str, Any]], task: str) -> tuple[np.ndarray, np.ndarray] | None:
     """Put one task's curves from several seeds on the first seed's step grid.
@@ -39,7 +37,7 @@ def plot_curves(
     :param curves_by_label: method label -> its seeds' curves.
     :param task: the task whose success is plotted.
     :param path: PNG file to write.
-    :param title: figure title (default: the task's label).
+    :param title: figure title (default: the task's name).
     :return: ``path``, or None when there was nothing to plot (no file written).
     """
     fig, ax = plt.subplots(figsize=(5, 3.5))
@@ -55,7 +53,7 @@ def plot_curves(
     if not drawn:
         plt.close(fig)
         return None
-    ax.set(xlabel="env steps", ylabel="success rate", ylim=(-0.02, 1.02), title=title or task_label(task))
+    ax.set(xlabel="env steps", ylabel="success rate", ylim=(-0.02, 1.02), title=title or task.split("/")[-1])
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -61,6 +61,12 @@ class LearningCurveCallback(BaseCallback):
             self.success[task].append(evaluate_task(self.model, task, self.n_episodes, self.seed)["success_rate"])
         self.eval_time_s += time.perf_counter() - start
 
+    def _on_training_start(self) -> None:
+        # The first point is the policy before any update (fine-tuning: the transferred policy).
+        if self.every:
+            self._record()
+            self._next = self.num_timesteps + self.every
+
     def _on_step(self) -> bool:
         if self.every and self.num_timesteps >= self._next:
             self._record()

@@ -144,6 +144,9 @@ def transfer_report(summary: dict[str, Any], config: dict[str, Any]) -> str:
         "",
         transfer_table(summary, family, sources, unseen),
         "",
+        "`0 task rep.` is the trained MATTAR model of the same seed fed z = 0 on every task (paper Section 4.1); "
+        "`w/o task rep.` is a policy trained without z, explainer or phase 1.",
+        "",
         "## Mean return (ours)",
         "",
         metric_table(summary, "mean_return", list(sources) + list(unseen)),
