@@ -107,7 +107,7 @@ class MockTargets(gym.Env):
         action = np.asarray(action)
         hits = np.bincount(action[action >= 2] - 2, minlength=self.layout.n_targets)
         self.hp[n:] = np.maximum(self.hp[n:] - 0.25 * hits, 0)
-        self.hp[:n] = np.maximum(self.hp[:n] - 0.1 * self.np_random.random(n), 0)
+        self.hp[:n] = np.maximum(self.hp[:n] - 0.3 * self.np_random.random(n), 0)
         self.t += 1
         return self._obs(), float(hits.sum()), bool(self.hp[n:].sum() == 0), self.t >= 8, {}
 

@@ -219,11 +219,15 @@ def collect_random_transitions(
 
 
 def _env_id(vec_env: VecEnv) -> str:
-    try:
-        spec = vec_env.get_attr("spec", indices=[0])[0]
-    except (AttributeError, Exception):
-        spec = None
-    return spec.id if spec is not None else "task"
+    for attr in ("task_id", "spec"):
+        try:
+            value = vec_env.get_attr(attr, indices=[0])[0]
+        except AttributeError:
+            continue
+        value = getattr(value, "id", value)
+        if isinstance(value, str):
+            return value
+    return "task"
 
 
 def _progress(total: int, enabled: bool, desc: str) -> Any:
@@ -244,7 +248,7 @@ def _mlp(in_dim: int, out_dim: int, hidden: int) -> nn.Sequential:
 
 
 class _Attention(nn.Module):
-    """Multi-head attention of one query token over a set of key/value tokens.
+    """Multi-head attention of query tokens over a set of key/value tokens.
 
     :param dim: token embedding size.
     :param n_heads: attention heads (must divide ``dim``).
@@ -258,15 +262,19 @@ class _Attention(nn.Module):
         self.q, self.k, self.v = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
 
     def forward(self, query: th.Tensor, tokens: th.Tensor) -> th.Tensor:
-        """``query [..., D]``, ``tokens [..., K, D]`` -> ``[..., D]`` (zeros when there are no tokens)."""
+        """Attend from ``query [..., N, D]`` to ``tokens``, zeros when there are no tokens.
+
+        ``tokens [..., N, K, D]``: every query has its own tokens (agent j's observation);
+        ``tokens [..., K, D]``: all N queries share them (the state), computed once per sample.
+        """
         if tokens.shape[-2] == 0:
             return th.zeros_like(query)
-        lead, d = query.shape[:-1], query.shape[-1]
-        h = self.n_heads
-        q = self.q(query).reshape(-1, h, 1, d // h)
-        k = self.k(tokens).reshape(-1, tokens.shape[-2], h, d // h).transpose(1, 2)
-        v = self.v(tokens).reshape(-1, tokens.shape[-2], h, d // h).transpose(1, 2)
-        return F.scaled_dot_product_attention(q, k, v).reshape(*lead, d)
+        shared = tokens.dim() == query.dim()
+        h, d = self.n_heads, query.shape[-1]
+        # [batch, heads, queries, d / h]: a shared set has N queries, an own set one query each
+        q = self.q(query).reshape(-1, query.shape[-2] if shared else 1, h, d // h).transpose(1, 2)
+        k, v = (f(tokens).reshape(-1, tokens.shape[-2], h, d // h).transpose(1, 2) for f in (self.k, self.v))
+        return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(query.shape)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,8 +301,9 @@ class _HyperHeads(nn.Module):
         super().__init__()
         self.specs = specs
         self.sizes = [math.prod(s) for spec in specs for s in spec.shapes]
-        self.body = nn.Sequential(nn.Linear(z_dim, hidden), nn.ReLU())
-        self.out = nn.Linear(hidden, sum(self.sizes))
+        # hidden=0: an affine map, so a convex mix of source z's generates the same mix of their parameters
+        self.body = nn.Sequential(nn.Linear(z_dim, hidden), nn.ReLU()) if hidden else nn.Identity()
+        self.out = nn.Linear(hidden or z_dim, sum(self.sizes))
         with th.no_grad():
             self.out.weight.mul_(0.1)
             self.out.bias.copy_(th.cat([_default_init(spec) for spec in specs]))
@@ -324,11 +333,12 @@ def _apply_head(x: th.Tensor, params: list[th.Tensor]) -> th.Tensor:
     each task's samples use their own set through broadcasting batched matmuls.
     """
     w1, b1, w2, b2 = params
-    if w1.dim() == 3:
-        t, pad = w1.shape[0], (1,) * (x.dim() - 3)
-        w1, w2 = w1.view(t, *pad, *w1.shape[1:]), w2.view(t, *pad, *w2.shape[1:])
-        b1, b2 = b1.view(t, *pad, 1, b1.shape[-1]), b2.view(t, *pad, 1, b2.shape[-1])
-    return F.relu(x @ w1 + b1) @ w2 + b2
+    if w1.dim() == 2:
+        return F.relu(x @ w1 + b1) @ w2 + b2
+    # fold every sample of a task into one matrix: a broadcast matmul would copy the weights per sample
+    flat = x.reshape(w1.shape[0], -1, x.shape[-1])
+    hidden = F.relu(th.baddbmm(b1.unsqueeze(1), flat, w1))
+    return th.baddbmm(b2.unsqueeze(1), hidden, w2).reshape(*x.shape[:-1], w2.shape[-1])
 
 
 class RepresentationExplainer(nn.Module):
@@ -336,12 +346,12 @@ class RepresentationExplainer(nn.Module):
 
     For every agent j the forward model embeds its own token (with the observation's global
     features and the one-hot of its basic action) and every other entity token of o_j (tokens of
-    the target group get a "targeted by a_j" flag) with an MLP per entity type. Attention of the
-    own embedding over the observation tokens and over the state tokens (agent j's own state
-    token flagged) gives a context c_j. Every next token is predicted from [its embedding, c_j] by
-    a shared trunk per entity type and a *generated* head per entity type (residual: the head
-    predicts the change of the token); the reward from c_j by a generated head. Only the generated
-    heads depend on z.
+    the target group get a "targeted by a_j" flag) with an MLP per entity type; state tokens are
+    embedded once per sample. Attention of the own embedding over o_j's tokens and over the state
+    tokens gives a context c_j. Every next token k is predicted from ``relu(W_t e_k + U_t c_j)``
+    (plus a learned flag on agent j's own state token) by a *generated* head per entity type
+    (residual: the head predicts the change of the token); the reward from c_j by a generated
+    head. Only the generated heads depend on z.
 
     :param layout: an entity layout of the task family (counts may differ between tasks; widths may not).
     :param task_rep_dim: m, the dimension of z.
@@ -379,10 +389,14 @@ class RepresentationExplainer(nn.Module):
             out_widths["state:global"] = in_widths["state:global"] = layout.state_global
         self.out_widths = out_widths
         self.embed = nn.ModuleDict({_key(t): _mlp(w, d, d) for t, w in in_widths.items()})
-        self.own_state_flag = nn.Parameter(th.zeros(d))
         self.obs_attention, self.state_attention = _Attention(d, n_heads), _Attention(d, n_heads)
         self.context = _mlp(3 * d, d, d)
-        self.trunk = nn.ModuleDict({_key(t): _mlp(2 * d, d, d) for t in out_widths})
+        # trunk of each output type: relu(W_t e_k + U_t c_j); split so the state tokens' part is
+        # computed once per sample and only the sum is formed per (agent, token)
+        self.trunk = nn.ModuleDict({_key(t): nn.Linear(d, d) for t in out_widths})
+        self.trunk_ctx = nn.ModuleDict({_key(t): nn.Linear(d, d, bias=False) for t in out_widths})
+        # added to agent j's own state token: the one its action moves
+        self.own_state_flag = nn.Parameter(th.zeros(d))
         specs = [_HeadSpec(_key(t), d, head_hidden, w) for t, w in out_widths.items()]
         specs.append(_HeadSpec("reward", d, head_hidden, 1))
         self.hyper = _HyperHeads(specs, task_rep_dim, hyper_hidden)
@@ -418,32 +432,28 @@ class RepresentationExplainer(nn.Module):
             with a leading ``T`` where z has one).
         """
         eta = self.generate(z)
-        inputs = self._input_tokens(batch, layout)
-        emb = {t: self.embed[_key(t)](x) for t, x in inputs.items()}
-        n = layout.n_agents
-        obs_tokens = _cat([emb[t] for t in emb if t.startswith("obs:")], emb[OWN])
-        state_emb = {t: _per_agent(e, n) for t, e in emb.items() if t.startswith("state:")}
-        if layout.agent_state_group is not None:
-            # tell agent j which state token is its own (its action moves that one)
-            key = f"state:{layout.agent_state_group}"
-            state_emb[key] = state_emb[key] + th.eye(n, device=emb[OWN].device)[..., None] * self.own_state_flag
-        state_tokens = _cat(list(state_emb.values()), emb[OWN])
-        h_obs = self.obs_attention(emb[OWN], obs_tokens)
-        h_state = self.state_attention(emb[OWN], state_tokens)
-        ctx = self.context(th.cat([emb[OWN], h_obs, h_state], dim=-1))
-        token_emb = {OWN: emb[OWN], **{t: e for t, e in emb.items() if t.startswith("obs:")}, **state_emb}
-        current = self._current_tokens(batch, layout)
+        emb = {t: self.embed[_key(t)](x) for t, x in self._input_tokens(batch, layout).items()}
+        own = emb[OWN]
+        obs_types = [t for t in emb if t.startswith("obs:")]
+        state_types = [t for t in emb if t.startswith("state:")]
+        h_obs = self.obs_attention(own, _cat([emb[t] for t in obs_types], own))
+        h_state = self.state_attention(own, _cat([emb[t] for t in state_types], own[..., 0, :]))
+        ctx = self.context(th.cat([own, h_obs, h_state], dim=-1))  # c_j [..., N, D]
+        current = _tokens(batch["obs"], batch["state"], layout)
         preds = {}
-        for t, e in token_emb.items():
-            c = ctx if e.dim() == ctx.dim() else ctx.unsqueeze(-2).expand(*e.shape[:-1], ctx.shape[-1])
-            feat = self.trunk[_key(t)](th.cat([e, c], dim=-1))
-            preds[t] = current[t] + _apply_head(feat, eta[_key(t)])
+        for t, e in emb.items():
+            u = self.trunk_ctx[_key(t)](ctx)
+            if t == OWN:
+                feat = self.trunk[_key(t)](e) + u
+            elif t in obs_types:
+                feat = self.trunk[_key(t)](e) + u.unsqueeze(-2)
+            else:  # state tokens [..., L, D] -> one prediction per agent j [..., N, L, D]
+                feat = self.trunk[_key(t)](e).unsqueeze(-3) + u.unsqueeze(-2)
+                if t == f"state:{layout.agent_state_group}":
+                    feat = feat + th.eye(layout.n_agents, device=feat.device)[..., None] * self.own_state_flag
+            preds[t] = current[t] + _apply_head(F.relu(feat), eta[_key(t)])
         preds["reward"] = _apply_head(ctx, eta["reward"]).squeeze(-1)
         return preds
-
-    def _current_tokens(self, batch: Mapping[str, th.Tensor], layout: EntityLayout) -> TensorDict:
-        """The tokens of (s, o_j) in the shapes of :meth:`predict`'s output."""
-        return _tokens(batch["obs"], batch["state"], layout)
 
     def _input_tokens(self, batch: Mapping[str, th.Tensor], layout: EntityLayout) -> TensorDict:
         obs, state, actions = batch["obs"], batch["state"], batch["actions"].long()

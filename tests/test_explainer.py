@@ -1,0 +1,238 @@
+"""Tests of the representation explainer: data collection, forward-model loss, phase-1 training, inference."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_mattar.common.layout import EntityGroup, LayoutError
+from sb3_mattar.mattar.explainer import (
+    RepresentationExplainer,
+    TransitionData,
+    collect_random_transitions,
+    infer_task_representation,
+    prediction_error,
+    sample_masked_actions,
+    stack_batches,
+    train_explainer,
+)
+from sb3_mattar.mattar.task_rep import TaskRepresentation, orthonormal_representations
+from tests._explainer_mocks import MockTargets
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # two intra-op threads on a busy 2-core machine spin against each other (10x slower here)
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def _targets_data(n_agents: int = 3, n_steps: int = 400, seed: int = 0) -> TransitionData:
+    vec_env = DummyVecEnv([lambda: MockTargets(n_agents=n_agents) for _ in range(4)])
+    return collect_random_transitions(vec_env, n_steps, seed=seed, task_id=f"targets-{n_agents}")
+
+
+# -- data ---------------------------------------------------------------------------------------------
+def test_sample_masked_actions_uniform_over_available():
+    rng = np.random.default_rng(0)
+    mask = np.zeros((20000, 6), dtype=np.int8)
+    mask[:, [1, 3, 4]] = 1
+    mask[:10, :] = 0  # rows without an available action fall back to action 0
+    actions = sample_masked_actions(mask, rng)
+    counts = np.bincount(actions[10:], minlength=6) / len(actions[10:])
+    assert set(np.unique(actions[10:])) == {1, 3, 4}
+    np.testing.assert_allclose(counts[[1, 3, 4]], 1 / 3, atol=0.02)
+    assert (actions[:10] == 0).all()
+
+
+def test_collect_random_transitions_respects_masks_and_episode_ends():
+    data = _targets_data(n_steps=403)  # not a multiple of n_envs
+    lay = data.layout
+    assert len(data) == 403 and data.task_id == "targets-3"
+    assert data.obs.shape == (403, lay.n_agents, lay.obs_dim) and data.state.shape == (403, lay.state_dim)
+    chosen = np.take_along_axis(data.action_mask, data.actions[..., None], axis=-1)[..., 0]
+    assert (chosen == 1).all(), "a random action was not available"
+    # within an episode next_obs is the following row's obs (4 envs interleaved); at an episode end it is
+    # the terminal observation, which is not the following reset observation
+    n_envs = 4
+    same = np.all(data.next_obs[:-n_envs] == data.obs[n_envs:], axis=(1, 2))
+    t_next = data.state[n_envs:, -1]  # state_global holds t / 8: 0 right after a reset
+    assert same[t_next > 0].all()
+    ends = t_next == 0
+    assert ends.any() and not same[ends].any()
+
+
+def test_collect_real_team_env_and_seed():
+    from sb3_mattar.common.vec_env import make_team_vec_env
+
+    a = collect_random_transitions(make_team_vec_env("mattar/Spread-3-v0", n_envs=4), 300, seed=3)
+    b = collect_random_transitions(make_team_vec_env("mattar/Spread-3-v0", n_envs=4), 300, seed=3)
+    assert a.task_id == "mattar/Spread-3-v0" and a.layout.n_agents == 3
+    np.testing.assert_array_equal(a.obs, b.obs)
+    np.testing.assert_array_equal(a.actions, b.actions)
+
+
+def test_transition_data_validation_and_save(tmp_path):
+    data = _targets_data(n_steps=40)
+    with pytest.raises(ValueError, match="next_state has shape"):
+        TransitionData(**{**_fields(data), "next_state": data.next_state[:, :-1]})
+    with pytest.raises(ValueError, match="actions must lie in"):
+        TransitionData(**{**_fields(data), "actions": data.actions + 10})
+    with pytest.raises(TypeError, match="EntityLayout"):
+        TransitionData(**{**_fields(data), "layout": "spread"})
+    with pytest.raises(TypeError, match="VecEnv"):
+        collect_random_transitions(MockTargets(), 10)
+    data.save(str(tmp_path / "d.npz"))
+    loaded = TransitionData.load(str(tmp_path / "d.npz"))
+    assert loaded.layout == data.layout and loaded.task_id == data.task_id
+    np.testing.assert_array_equal(loaded.next_obs, data.next_obs)
+
+
+def _fields(data: TransitionData) -> dict:
+    return {f: getattr(data, f) for f in ("obs", "state", "actions", "next_obs", "next_state", "reward", "layout", "task_id")}
+
+
+# -- model and loss -----------------------------------------------------------------------------------
+def test_one_explainer_reads_every_team_size_and_rejects_other_widths():
+    th.manual_seed(0)
+    small, large = _targets_data(2, 64), _targets_data(5, 64)
+    explainer = RepresentationExplainer(small.layout, task_rep_dim=8, embed_dim=16)
+    z = orthonormal_representations(2, 8, seed=0)[0]
+    for data in (small, large):
+        batch = data.batch(np.arange(16))
+        per_sample = explainer.loss(batch, z, reduce=False, layout=data.layout)
+        assert per_sample.shape == (16,) and th.isfinite(per_sample).all()
+        preds = explainer.predict(batch, data.layout, z)
+        n = data.layout.n_agents
+        assert preds["state:agent"].shape == (16, n, n, 2)
+        assert preds["obs:enemy"].shape == (16, n, 2, 2)
+        assert preds["own"].shape == (16, n, 3)  # own token + obs_global
+        assert preds["reward"].shape == (16, n)
+    lay3 = MockTargets(3).layout
+    other = dataclasses.replace(lay3, obs_groups=(EntityGroup("ally", 2, 4), lay3.obs_groups[1]))
+    with pytest.raises(LayoutError, match="'ally' has token width 4"):
+        explainer.check_layout(other)
+
+
+def test_loss_masks_dead_agents_and_absent_state_tokens():
+    th.manual_seed(0)
+    data = _targets_data(3, 400)
+    explainer = RepresentationExplainer(data.layout, task_rep_dim=8, embed_dim=16)
+    z = np.eye(8, dtype=np.float32)[0]
+    batch = data.batch(np.arange(len(data)))
+    dead = (batch["obs"].abs().sum(-1) == 0).any(-1)
+    assert dead.any(), "the mock should produce dead agents"
+    base = explainer.loss(batch, z, reduce=False)
+    # the next observation of a dead agent is not a target
+    changed = {**batch, "next_obs": batch["next_obs"].clone()}
+    dead_rows = batch["obs"].abs().sum(-1) == 0
+    changed["next_obs"][dead_rows] = 5.0
+    th.testing.assert_close(explainer.loss(changed, z, reduce=False), base)
+    # an absent state token (zero at t and t+1) is masked: its prediction error does not count
+    preds = explainer.predict(batch, data.layout, z)
+    enemies = batch["state"][:, 6:10].reshape(-1, 2, 2)
+    next_enemies = batch["next_state"][:, 6:10].reshape(-1, 2, 2)
+    absent = (enemies.abs().sum(-1) + next_enemies.abs().sum(-1)) == 0
+    assert absent.any()
+    assert (preds["state:enemy"][absent.unsqueeze(1).expand(-1, 3, -1)].abs() > 0).any(), "need nonzero predictions there"
+    # a real target that differs does change the loss
+    moved = {**batch, "next_state": batch["next_state"] + 1.0}
+    some_alive = ~(batch["obs"].abs().sum(-1) == 0).all(-1)
+    assert (explainer.loss(moved, z, reduce=False) > base)[some_alive].all()
+
+
+def test_target_action_flags_the_targeted_token():
+    th.manual_seed(0)
+    data = _targets_data(3, 40)
+    explainer = RepresentationExplainer(data.layout, task_rep_dim=8, embed_dim=16)
+    batch = data.batch(np.arange(8))
+    batch["actions"] = th.full_like(batch["actions"], 3)  # target enemy 1
+    tokens = explainer._input_tokens(batch, data.layout)
+    assert (tokens["obs:enemy"][..., 1, -1] == 1).all() and (tokens["obs:enemy"][..., 0, -1] == 0).all()
+    assert (tokens["own"][..., -2:] == 0).all()  # no basic action one-hot for a target action
+
+
+def test_task_batched_loss_equals_per_task_loss():
+    th.manual_seed(0)
+    a, b = _targets_data(3, 64, seed=0), _targets_data(3, 64, seed=1)
+    explainer = RepresentationExplainer(a.layout, task_rep_dim=8, embed_dim=16)
+    zs = orthonormal_representations(2, 8, seed=1)
+    idx = np.arange(32)
+    together = explainer.loss(stack_batches([a.batch(idx), b.batch(idx)]), zs, reduce=False)
+    th.testing.assert_close(together[0], explainer.loss(a.batch(idx), zs[0], reduce=False))
+    th.testing.assert_close(together[1], explainer.loss(b.batch(idx), zs[1], reduce=False))
+
+
+def test_z_differs_and_gradient_reaches_mu():
+    th.manual_seed(0)
+    data = _targets_data(3, 64)
+    explainer = RepresentationExplainer(data.layout, task_rep_dim=8, embed_dim=16)
+    zs = th.as_tensor(orthonormal_representations(3, 8, seed=0))
+    batch = data.batch(np.arange(32))
+    assert not th.allclose(explainer.loss(batch, zs[0]), explainer.loss(batch, zs[1]))
+    w = th.zeros(3, requires_grad=True)
+    explainer.loss(batch, th.softmax(w, 0) @ zs).backward()
+    assert w.grad is not None and w.grad.abs().sum() > 0
+
+
+# -- training and inference ------------------------------------------------------------------------------
+def test_train_explainer_learns_logs_and_is_deterministic(tmp_path):
+    datasets = {"a": _targets_data(2, 400, seed=0), "b": _targets_data(4, 400, seed=1)}
+    zs = dict(zip(datasets, orthonormal_representations(2, 8, seed=0), strict=True))
+    curves = []
+    for run in range(2):
+        th.manual_seed(0)
+        explainer = RepresentationExplainer(datasets["a"].layout, task_rep_dim=8, embed_dim=16)
+        logger = Logger(str(tmp_path / f"run{run}"), output_formats=[])
+        curves.append(
+            train_explainer(explainer, datasets, zs, n_updates=60, batch_size=64, logger=logger, seed=0, log_interval=30)
+        )
+    assert curves[0] == curves[1], "training is not deterministic given the seeds"
+    for k in datasets:
+        assert len(curves[0][k]) == 60
+        assert np.mean(curves[0][k][-10:]) < 0.5 * np.mean(curves[0][k][:5]), f"loss of {k} did not fall"
+    with pytest.raises(KeyError, match="no task representation for source 'b'"):
+        train_explainer(explainer, datasets, {"a": zs["a"]}, n_updates=1)
+    with pytest.raises(ValueError, match="zs\\['a'\\] has shape"):
+        train_explainer(explainer, datasets, {"a": np.zeros(3), "b": zs["b"]}, n_updates=1)
+
+
+def test_logger_receives_per_source_losses(tmp_path):
+    datasets = {"a": _targets_data(2, 100, seed=0), "b": _targets_data(3, 100, seed=1)}
+    zs = dict(zip(datasets, orthonormal_representations(2, 8, seed=0), strict=True))
+    explainer = RepresentationExplainer(datasets["a"].layout, task_rep_dim=8, embed_dim=16)
+    recorded = []
+
+    class Recorder(Logger):
+        def dump(self, step: int = 0) -> None:
+            recorded.append((step, dict(self.name_to_value)))
+            super().dump(step)
+
+    train_explainer(explainer, datasets, zs, 4, batch_size=16, logger=Recorder(None, []), log_interval=2)
+    assert [step for step, _ in recorded] == [2, 4]
+    assert {"repr/loss_a", "repr/loss_b"} <= set(recorded[-1][1])
+
+
+def test_infer_returns_convex_weights_and_source_errors():
+    datasets = {"a": _targets_data(2, 200, seed=0), "b": _targets_data(4, 200, seed=1)}
+    zs = dict(zip(datasets, orthonormal_representations(2, 8, seed=0), strict=True))
+    th.manual_seed(0)
+    explainer = RepresentationExplainer(datasets["a"].layout, task_rep_dim=8, embed_dim=16)
+    before = [p.detach().clone() for p in explainer.parameters()]
+    rep = infer_task_representation(explainer, _targets_data(3, 200, seed=2), zs, n_updates=20, source_data=datasets, seed=0)
+    assert isinstance(rep, TaskRepresentation) and rep.task_id == "targets-3"
+    assert set(rep.weights) == {"a", "b"} and abs(sum(rep.weights.values()) - 1) < 1e-5
+    np.testing.assert_allclose(rep.z, sum(rep.weights[k] * zs[k] for k in zs), atol=1e-5)
+    assert len(rep.loss_curve) == 20 and set(rep.source_errors) == {"a", "b"}
+    assert rep.source_errors["a"] == pytest.approx(prediction_error(explainer, datasets["a"], rep.z, seed=0), rel=1e-5)
+    assert all(th.equal(p, q) for p, q in zip(before, explainer.parameters(), strict=True)), "theta changed"
+    assert all(p.requires_grad for p in explainer.parameters()), "theta left frozen"
+    no_sources = infer_task_representation(explainer, datasets["a"], zs, n_updates=2)
+    assert no_sources.source_errors == {}
