@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-import torch as th
 
 from sb3_mattar import MATTAR
 
@@ -22,7 +21,7 @@ def main() -> None:
     parser.add_argument("--sources", nargs="+", default=["mattar/Spread-2-v0", "mattar/Spread-3-v0", "mattar/Spread-4-v0"])
     parser.add_argument("--unseen", default="mattar/Spread-5-v0")
     parser.add_argument("--steps", type=int, default=200_000)
-    parser.add_argument("--fast", action="store_true", help="short-run settings (Adam 1e-3, quick epsilon decay)")
+    parser.add_argument("--fast", action="store_true", help="short-run settings (lr 1e-3, quick epsilon decay)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", default="spread_mattar.zip")
     args = parser.parse_args()
@@ -34,7 +33,6 @@ def main() -> None:
             "learning_rate": 1e-3,
             "exploration_steps": 8000,
             "target_update_interval": 100,
-            "policy_kwargs": {"optimizer_class": th.optim.Adam},
         }
     model = MATTAR("PINPolicy", args.sources, n_envs=8, verbose=1, seed=args.seed, **kwargs)
     model.learn(total_timesteps=args.steps, log_interval=20)

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import torch as th
-
 from sb3_mattar import MATTAR
 
 
 def test_spread_2_learns():
-    # tuned for a short CI run (the defaults are the paper's): faster epsilon decay, Adam at 1e-3,
+    # tuned for a short CI run (the defaults are the paper's): faster epsilon decay, lr 1e-3,
     # batches of 16 episodes, target update every 100 episodes
     model = MATTAR(
         "PINPolicy",
@@ -18,7 +16,6 @@ def test_spread_2_learns():
         learning_rate=1e-3,
         exploration_steps=8000,
         target_update_interval=100,
-        policy_kwargs={"optimizer_class": th.optim.Adam},
         seed=0,
     )
     untrained = model.evaluate("mattar/Spread-2-v0", n_episodes=64, seed=7)

@@ -10,7 +10,7 @@ import torch as th
 from conftest import MockTeamEnv
 
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
-from sb3_mattar.mattar.policies import PINPolicy, attention_pool, self_attention_mean
+from sb3_mattar.mattar.policies import EntityAttention, PINPolicy
 
 
 def make_policy(env: MockTeamEnv, **kwargs) -> PINPolicy:
@@ -36,26 +36,30 @@ def random_obs(env: MockTeamEnv, batch: int, steps: int, seed: int = 0) -> tuple
     return th.as_tensor(np.array(obs)), th.as_tensor(np.array(states))
 
 
-def test_attention_pool_matches_softmax_attention():
+def test_entity_attention_is_softmax_attention_with_linear_keys_and_values():
     th.manual_seed(0)
-    d, n_ent = 8, 5
-    query, entities = th.randn(4, d), th.randn(4, n_ent, d)
-    mask = th.tensor([[1, 1, 0, 1, 0]] * 4, dtype=th.bool)
-    q_proj, key, value = (th.nn.Linear(d, d, bias=False) for _ in range(3))
-    ours = value(attention_pool(query, entities, mask, key))
-    scores = (query.unsqueeze(-2) @ key(entities).transpose(-1, -2)).squeeze(-2) / math.sqrt(d)
-    weights = th.softmax(scores.masked_fill(~mask, -math.inf), dim=-1)
-    reference = (weights.unsqueeze(-1) * value(entities)).sum(-2)
-    assert th.allclose(ours, reference, atol=1e-5)
+    d = 8
+    groups = (EntityGroup("ally", 3, 2), EntityGroup("landmark", 2, 3))
+    attention = EntityAttention(groups, d, 5)
+    query = th.randn(4, 2, d)
+    tokens = {"ally": th.randn(4, 3, 2), "landmark": th.randn(4, 2, 3)}
+    tokens["ally"][:, 1] = 0.0  # absent
+    ours = attention(query, tokens, groups)
+    # reference: every token projected to its key and value, one softmax over all present tokens
+    keys, values, present = [], [], []
+    for g in groups:
+        k = attention.key[g.name].weight  # [w + 1, d]: W_k^T and the key bias direction
+        x = tokens[g.name]
+        keys.append(th.cat([x, th.ones_like(x[..., :1])], -1) @ k)  # [4, N_g, d]
+        values.append(attention.value[g.name](x))
+        present.append(x.abs().sum(-1) > 0)
+    keys, values, present = th.cat(keys, 1), th.cat(values, 1), th.cat(present, 1)
+    scores = query @ keys.transpose(-1, -2) / math.sqrt(d)
+    weights = th.softmax(scores.masked_fill(~present[:, None], -math.inf), dim=-1)
+    assert th.allclose(ours, weights @ values, atol=1e-5)
     # nothing present: zero, not NaN
-    empty = attention_pool(query, entities, th.zeros_like(mask), key)
+    empty = attention(query, {k: th.zeros_like(v) for k, v in tokens.items()}, groups)
     assert th.equal(empty, th.zeros_like(empty))
-    # self-attention averaged over the present entities
-    ours = value(self_attention_mean(entities, mask, q_proj, key))
-    scores = q_proj(entities) @ key(entities).transpose(-1, -2) / math.sqrt(d)
-    attended = th.softmax(scores.masked_fill(~mask[:, None], -math.inf), dim=-1) @ value(entities)
-    reference = attended[mask.nonzero(as_tuple=True)].view(4, 3, d).mean(1)
-    assert th.allclose(ours, reference, atol=1e-5)
 
 
 @pytest.mark.parametrize("n_enemies", [0, 2])

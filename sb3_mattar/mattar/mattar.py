@@ -74,9 +74,10 @@ class MATTAR(BaseAlgorithm):
     ``batch_size`` episodes from each source buffer and sums the per-task double-Q TD losses.
 
     Defaults follow the paper / pymarl's QMIX (DESIGN.md section 3): gamma 0.99, batch 32
-    episodes, buffer 5000 episodes, lr 5e-4 with RMSprop (alpha 0.99, eps 1e-5; pass
-    ``policy_kwargs=dict(optimizer_class=th.optim.Adam)`` for Adam), grad-norm clip 10, target
-    update every 200 episodes (counted over all tasks), epsilon 1.0 -> 0.05 over 50k steps.
+    episodes, buffer 5000 episodes, lr 5e-4 with Adam as EPyMARL's QMIX (pymarl's RMSprop with
+    alpha 0.99, eps 1e-5: ``policy_kwargs=dict(optimizer_class=th.optim.RMSprop)``), grad-norm clip
+    10, target update every 200 episodes (counted over all tasks), epsilon 1.0 -> 0.05 over 50k
+    steps, 8 parallel envs per task.
 
     Time limits are not terminal states: a truncated episode bootstraps from its last observation,
     a terminated one does not.

@@ -86,62 +86,64 @@ def _present(tokens: th.Tensor) -> th.Tensor:
     return tokens.abs().sum(-1) > 0
 
 
-def attention_pool(query: th.Tensor, entities: th.Tensor, mask: th.Tensor, key: nn.Linear) -> th.Tensor:
-    """One query attending over entities: ``sum_j softmax_j(q . W_k e_j / sqrt(d_k)) e_j``.
-
-    Scaled dot-product attention with linear keys and values, ``softmax(q K^T / sqrt(d_k)) V`` with
-    ``K = E W_k^T`` and ``V = E W_v^T``, equals ``W_v`` applied to this sum. Folding ``W_k`` into the
-    query and applying ``W_v`` after the sum projects one vector per query instead of one per
-    entity, and an elementwise product replaces a batch of tiny matmuls: several times faster on
-    CPU, the same function. Absent entities get no weight; with none present the sum is zero.
-
-    :param query: ``[..., d]`` (already projected by ``W_q``).
-    :param entities: ``[..., N, d]`` entity embeddings.
-    :param mask: ``[..., N]`` bool, True where the entity is present.
-    :param key: the key projection ``W_k`` (no bias).
-    :return: ``[..., d]``
-    """
-    qk = query @ key.weight  # W_k^T q
-    scores = (qk.unsqueeze(-2) * entities).sum(-1) / math.sqrt(query.shape[-1])
-    weights = th.softmax(scores.masked_fill(~mask, _MASKED), dim=-1) * mask
-    return (weights.unsqueeze(-1) * entities).sum(-2)
+def _matmul(a: th.Tensor, b: th.Tensor) -> th.Tensor:
+    """``a @ b`` for ``a [..., Q, K]``, ``b [..., K, N]``; one query row as a broadcast product (faster than tiny bmm)."""
+    if a.shape[-2] == 1:
+        return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
+    return a @ b
 
 
-def self_attention_mean(entities: th.Tensor, mask: th.Tensor, query: nn.Linear, key: nn.Linear) -> th.Tensor:
-    """Self-attention over entities, averaged over the present ones (before ``W_v``, as :func:`attention_pool`).
+class EntityAttention(nn.Module):
+    """Scaled dot-product attention from query vectors over entity tokens, with per-type linear keys/values.
 
-    ``mean_i sum_j a_ij e_j = sum_j c_j e_j`` with ``c_j = mean_i a_ij``: one ``[N, N]`` score matrix
-    per sample and no ``[N, N, d]`` tensor, so the cost stays small for large teams.
+    For a token ``x_j`` of type ``g``, key ``K_j = W_k^g x_j + b_k^g`` and value ``V_j = W_v^g x_j + b_v^g``.
+    The score ``q . K_j = (W_k^g^T q) . x_j + q . b_k^g``: a query projected into the type's token
+    space plus a per-type offset, so keys need not be computed token by token. The output
+    ``sum_j a_j V_j = sum_g W_v^g (sum_{j in g} a_j x_j) + b_v^g sum_{j in g} a_j``. Computed this way,
+    every per-token operation runs at the token width (2-4 features) instead of the embedding width:
+    the same function as projecting every token, several times cheaper on CPU. Absent (all-zero)
+    tokens get no weight; with none present the output is zero.
 
-    :param entities: ``[..., N, d]``; ``mask``: ``[..., N]`` bool.
-    :return: ``[..., d]`` (zero when no entity is present)
-    """
-    qk = query(entities) @ key.weight
-    scores = qk @ entities.transpose(-1, -2) / math.sqrt(entities.shape[-1])
-    mask_f = mask.to(entities.dtype)
-    weights = th.softmax(scores.masked_fill(~mask.unsqueeze(-2), _MASKED), dim=-1) * mask_f.unsqueeze(-2)
-    row_weight = mask_f / mask_f.sum(-1, keepdim=True).clamp(min=1.0)
-    coef = (weights * row_weight.unsqueeze(-1)).sum(-2)
-    return (coef.unsqueeze(-1) * entities).sum(-2)
-
-
-class EntityEncoder(nn.Module):
-    """One linear + ReLU embedding per entity type; concatenates the groups of a task.
-
-    :param groups: the entity groups (only names and widths matter; counts come from each task).
-    :param embed_dim: embedding size.
+    :param groups: the entity groups (names and widths; counts come from each task).
+    :param query_dim: size of the query vectors.
+    :param out_dim: size of the values (output).
     """
 
-    def __init__(self, groups: tuple[EntityGroup, ...], embed_dim: int) -> None:
+    def __init__(self, groups: tuple[EntityGroup, ...], query_dim: int, out_dim: int) -> None:
         super().__init__()
-        self.embed = nn.ModuleDict({_key(g.name): nn.Sequential(nn.Linear(g.width, embed_dim), nn.ReLU()) for g in groups})
-        self.embed_dim = embed_dim
+        self.scale = 1.0 / math.sqrt(query_dim)
+        # key[g](q) = W_k^g^T q (token space) and its type offset q . b_k^g
+        self.key = nn.ModuleDict({_key(g.name): nn.Linear(query_dim, g.width + 1, bias=False) for g in groups})
+        self.value = nn.ModuleDict({_key(g.name): nn.Linear(g.width, out_dim) for g in groups})
 
-    def forward(self, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> tuple[th.Tensor, th.Tensor]:
-        """Embed ``{group: [..., count, width]}`` -> ``([..., N, embed_dim], present [..., N])``."""
-        present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1)
-        embedded = th.cat([self.embed[_key(g.name)](tokens[g.name]) for g in groups], dim=-2)
-        return embedded, present
+    def scores(self, query: th.Tensor, tokens: th.Tensor, name: str) -> th.Tensor:
+        """``q . K_j`` for queries ``[..., Q, d]`` and tokens ``[..., N, w]`` of one type -> ``[..., Q, N]``."""
+        qk = self.key[_key(name)](query)
+        return (_matmul(qk[..., :-1], tokens.transpose(-1, -2)) + qk[..., -1:]) * self.scale
+
+    def pool(self, weights: th.Tensor, tokens: th.Tensor, name: str) -> th.Tensor:
+        """``sum_j a_j V_j`` for weights ``[..., Q, N]`` over tokens ``[..., N, w]`` of one type."""
+        value = self.value[_key(name)]
+        pooled = _matmul(weights, tokens)
+        return nn.functional.linear(pooled, value.weight) + weights.sum(-1, keepdim=True) * value.bias
+
+    def forward(self, query: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
+        """Attend from ``query [..., Q, d]`` over ``{type: [..., N_g, w_g]}`` -> ``[..., Q, out_dim]``."""
+        return self.pool_weights(self.weights(query, tokens, groups), tokens, groups)
+
+    def weights(self, query: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
+        """Attention weights ``[..., Q, N]`` over the concatenated tokens (zero for absent ones)."""
+        scores = th.cat([self.scores(query, tokens[g.name], g.name) for g in groups], dim=-1)
+        present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1).unsqueeze(-2)
+        return th.softmax(scores.masked_fill(~present, _MASKED), dim=-1) * present
+
+    def pool_weights(self, weights: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
+        out, start = None, 0
+        for g in groups:
+            part = self.pool(weights[..., start : start + g.count], tokens[g.name], g.name)
+            out = part if out is None else out + part
+            start += g.count
+        return out
 
 
 class AgentNetwork(nn.Module):
@@ -163,15 +165,15 @@ class AgentNetwork(nn.Module):
         self.own = nn.Sequential(nn.Linear(layout.own_width + layout.obs_global, embed_dim), nn.ReLU())
         self.has_entities = len(layout.obs_groups) > 0
         if self.has_entities:
-            self.entities = EntityEncoder(layout.obs_groups, embed_dim)
-            self.query = nn.Linear(embed_dim, embed_dim, bias=False)
-            self.key = nn.Linear(embed_dim, embed_dim, bias=False)
-            self.value = nn.Linear(embed_dim, embed_dim, bias=False)
+            # the own embedding is the query; W_q folds into the per-type key maps
+            self.attention = EntityAttention(layout.obs_groups, embed_dim, embed_dim)
         self.gru_in = CondLinear([embed_dim, embed_dim, z_dim], hidden_dim)
         self.gru = nn.GRU(hidden_dim, hidden_dim, batch_first=True)
         self.basic_head = CondMLP([hidden_dim, z_dim], hidden_dim, layout.n_basic_actions)
         self.target_group = layout.target_group
         if self.target_group is not None:
+            width = layout.obs_group(self.target_group).width
+            self.target_embed = nn.Sequential(nn.Linear(width, embed_dim), nn.ReLU())
             self.target_head = CondMLP([embed_dim, hidden_dim, z_dim], hidden_dim, 1)
 
     def initial_state(self, n: int) -> th.Tensor:
@@ -193,9 +195,7 @@ class AgentNetwork(nn.Module):
         own, groups, glob = layout.split_obs(obs)
         e_own = self.own(th.cat([own, glob], dim=-1) if layout.obs_global else own)
         if self.has_entities:
-            e_ent, present = self.entities(groups, layout.obs_groups)
-            pooled = attention_pool(self.query(e_own), e_ent, present, self.key)
-            h = self.value(pooled)
+            h = self.attention(e_own.unsqueeze(-2), groups, layout.obs_groups).squeeze(-2)
         else:
             h = th.zeros_like(e_own)
         z_seq = z[:, None, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T and agents
@@ -206,8 +206,7 @@ class AgentNetwork(nn.Module):
         g = out.reshape(b, n, t, self.hidden_dim).transpose(1, 2)
         q = self.basic_head(g, z_seq)
         if self.target_group is not None and layout.n_targets > 0:
-            # the target tokens' embeddings are the ones the attention read
-            e_tgt = self.entities.embed[_key(self.target_group)](groups[self.target_group])
+            e_tgt = self.target_embed(groups[self.target_group])
             z_tgt = z_seq.unsqueeze(-2) if z_seq is not None else None
             q_tgt = self.target_head(e_tgt, g.unsqueeze(-2), z_tgt).squeeze(-1)
             q = th.cat([q, q_tgt], dim=-1)
@@ -233,13 +232,12 @@ class AttentionMixer(nn.Module):
             self.hyper_w1 = CondMLP(cond, hypernet_dim, layout.n_agents * embed_dim)
         else:
             self.agent_group = layout.agent_state_group
-            self.entities = EntityEncoder(layout.state_groups, hypernet_dim)
-            self.state_global = layout.state_global
-            if layout.state_global:
-                self.global_token = nn.Sequential(nn.Linear(layout.state_global, hypernet_dim), nn.ReLU())
-            self.query = nn.Linear(hypernet_dim, hypernet_dim, bias=False)
-            self.key = nn.Linear(hypernet_dim, hypernet_dim, bias=False)
-            self.value = nn.Linear(hypernet_dim, hypernet_dim, bias=False)
+            groups = _state_tokens(layout)
+            # self-attention: a query per state token (linear per type), keys/values in EntityAttention
+            self.query = nn.ModuleDict({_key(g.name): nn.Linear(g.width, hypernet_dim) for g in groups})
+            self.attention = EntityAttention(groups, hypernet_dim, hypernet_dim)
+            agent_width = layout.state_group(self.agent_group).width
+            self.agent_embed = nn.Sequential(nn.Linear(agent_width, hypernet_dim), nn.ReLU())
             cond = [hypernet_dim, z_dim]
             # [h_state, z, agent i's state token] -> agent i's first-layer weights
             self.hyper_w1 = CondMLP([*cond, hypernet_dim], hypernet_dim, embed_dim)
@@ -264,20 +262,28 @@ class AttentionMixer(nn.Module):
 
     def _state_embedding(self, state: th.Tensor, layout: EntityLayout) -> tuple[th.Tensor, th.Tensor]:
         """``(h_state [B, T, d], agent state token embeddings [B, T, n, d])``."""
-        groups, glob = layout.split_state(state)
-        e_ent, present = self.entities(groups, layout.state_groups)
-        if self.state_global:
-            e_ent = th.cat([e_ent, self.global_token(glob).unsqueeze(-2)], dim=-2)
-            present = th.cat([present, th.ones_like(present[..., :1])], dim=-1)
-        # self-attention over the state tokens, then the mean over present tokens; W_v commutes with both
-        h_state = self.value(self_attention_mean(e_ent, present, self.query, self.key))
-        # the agent group's tokens: their slice of the concatenated entity embeddings
-        start = 0
-        for g in layout.state_groups:
-            if g.name == self.agent_group:
-                break
-            start += g.count
-        return h_state, e_ent[..., start : start + layout.n_agents, :]
+        groups = _state_tokens(layout)
+        tokens, glob = layout.split_state(state)
+        if layout.state_global:
+            tokens = {**tokens, _GLOBAL: glob.unsqueeze(-2)}
+        queries = th.cat([self.query[_key(g.name)](tokens[g.name]) for g in groups], dim=-2)
+        weights = self.attention.weights(queries, tokens, groups)  # [B, T, N, N]
+        # the mean over present tokens of their attention outputs = one attention with the mean weights
+        present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1).to(weights.dtype)
+        row = (present / present.sum(-1, keepdim=True).clamp(min=1.0)).unsqueeze(-1)
+        mean_weights = (weights * row).sum(-2, keepdim=True)  # [B, T, 1, N]
+        h_state = self.attention.pool_weights(mean_weights, tokens, groups).squeeze(-2)
+        return h_state, self.agent_embed(tokens[self.agent_group])
+
+
+_GLOBAL = "_global"
+
+
+def _state_tokens(layout: EntityLayout) -> tuple[EntityGroup, ...]:
+    """The state's entity groups, with the global features (if any) as one more token."""
+    if layout.state_global:
+        return (*layout.state_groups, EntityGroup(_GLOBAL, 1, layout.state_global))
+    return layout.state_groups
 
 
 class PINPolicy(BasePolicy):
@@ -296,9 +302,9 @@ class PINPolicy(BasePolicy):
     :param hidden_dim: GRU hidden size.
     :param mixing_embed_dim: mixer hidden size.
     :param hypernet_dim: hidden size of the mixer's hypernetworks and state attention.
-    :param optimizer_class: optimizer (pymarl's QMIX uses RMSprop).
-    :param optimizer_kwargs: optimizer arguments other than the learning rate
-        (default for RMSprop: ``alpha=0.99, eps=1e-5`` as pymarl).
+    :param optimizer_class: optimizer; Adam as EPyMARL's QMIX (pymarl's original uses
+        ``th.optim.RMSprop``, which gets pymarl's ``alpha=0.99, eps=1e-5`` unless given other kwargs).
+    :param optimizer_kwargs: optimizer arguments other than the learning rate.
     """
 
     def __init__(
@@ -313,7 +319,7 @@ class PINPolicy(BasePolicy):
         hidden_dim: int = 64,
         mixing_embed_dim: int = 32,
         hypernet_dim: int = 64,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.RMSprop,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
         if optimizer_kwargs is None and optimizer_class is th.optim.RMSprop:
