@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+import torch as th
 
 from sb3_mattar import MATTAR
 
@@ -24,7 +25,9 @@ def main() -> None:
     parser.add_argument("--fast", action="store_true", help="short-run settings (lr 1e-3, quick epsilon decay)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", default="spread_mattar.zip")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core CPU)")
     args = parser.parse_args()
+    th.set_num_threads(args.threads)
 
     kwargs = {}
     if args.fast:
