@@ -52,6 +52,14 @@ def test_runs_on_every_family(env_id):
     assert np.isfinite([v["train/loss"] for v in writer.values if "train/loss" in v]).all()
 
 
+def test_runs_on_smax():
+    # the SMAC-like family needs JAX (the `smax` extra); it has target actions ("attack enemy j")
+    pytest.importorskip("jaxmarl")
+    model = MATTAR("PINPolicy", "mattar/SMAX-3m-v0", **FAST)
+    model.learn(300)
+    assert model._n_updates > 0
+
+
 def test_runs_with_target_actions():
     model = MATTAR("PINPolicy", make_mock_vec_env(2, n_agents=3, n_enemies=2), **FAST)
     model.learn(200)
