@@ -168,13 +168,19 @@ PROFILES: dict[str, Profile] = {
             name="quick",
             seeds=2,
             timesteps=100_000,
-            adapt_steps=10_000,
+            adapt_steps=5_000,
             eval_episodes=32,
-            curve_every=10_000,
+            curve_every=20_000,
             curve_episodes=8,
             finetune_steps=50_000,
-            model_kwargs={},
-            note="quick: a reduced budget that fits one family in <= 40 min on a 2-core CPU; not the paper's budget.",
+            # One update per episode costs ~0.3 s on this CPU with 8 episodes per source task
+            # (1.2 s with the paper's 32): 8 per task is still 32 episodes per update over 4 sources.
+            model_kwargs={"batch_size": 8, "repr_steps": 5_000, "exploration_steps": 20_000},
+            note=(
+                "quick: 2 seeds, 100k training steps, 5k adaptation steps, batch 8 episodes per task, 5k phase-1 "
+                "samples per source (the paper: 5 seeds, 2M, 50k, 32, 50k); fits one family in about 40 min "
+                "on a 2-core CPU with --n-jobs 2. Not the paper's budget."
+            ),
         ),
         Profile(
             name="paper",

@@ -7,6 +7,7 @@ MATTAR's public API is in this module, in small functions, so an API change is f
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Sequence
@@ -16,9 +17,10 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_mattar.benchmark.profiles import METHODS, Method, get_method
-from sb3_mattar.benchmark.spec import RunSpec
+from sb3_mattar.benchmark.spec import RunSpec, write_json
 
 MODEL_FILE = "model.zip"
+TRAINED_FILE = "trained.json"
 METRICS = ("success_rate", "mean_return", "mean_length")
 # Offset of the evaluation envs' seeds, so evaluation never replays the training envs' episodes.
 EVAL_SEED_OFFSET = 100_000
@@ -143,16 +145,26 @@ def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
     method = get_method(spec.method)
     if spec.kind != "transfer":
         raise ValueError(f"transfer_run got a {spec.kind!r} run")
-    model = new_model(spec.sources, method, spec)
     eval_seed = spec.seed + EVAL_SEED_OFFSET
-    curve = LearningCurveCallback(spec.sources, spec.curve_every, spec.curve_episodes, eval_seed)
-    timing: dict[str, float] = {}
-
-    start = time.perf_counter()
-    model.learn(spec.timesteps, callback=curve)
-    timing["train"] = time.perf_counter() - start - curve.eval_time_s
-    timing["curve_eval"] = curve.eval_time_s
-    model.save(os.path.join(folder, MODEL_FILE))
+    trained = _load_trained(spec, folder)
+    if trained is None:
+        model = new_model(spec.sources, method, spec)
+        curve = LearningCurveCallback(spec.sources, spec.curve_every, spec.curve_episodes, eval_seed)
+        start = time.perf_counter()
+        model.learn(spec.timesteps, callback=curve)
+        timing = {"train": time.perf_counter() - start - curve.eval_time_s, "curve_eval": curve.eval_time_s}
+        model.save(os.path.join(folder, MODEL_FILE))
+        # A checkpoint: if adapting or evaluating fails, a rerun starts from the trained model.
+        trained = {
+            "spec": spec.to_dict(),
+            "curve": curve.to_dict(),
+            "timing_s": timing,
+            "num_timesteps": int(model.num_timesteps),
+        }
+        write_json(os.path.join(folder, TRAINED_FILE), trained)
+    else:
+        model = load_model(os.path.join(folder, MODEL_FILE))
+    timing = dict(trained["timing_s"])
 
     start = time.perf_counter()
     reps = {task: adapt(model, task, spec) for task in spec.unseen} if method.adapts else {}
@@ -169,10 +181,20 @@ def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
     return {
         "eval": evals,
         "task_reps": reps,
-        "curve": curve.to_dict(),
+        "curve": trained["curve"],
         "timing_s": timing,
-        "num_timesteps": int(model.num_timesteps),
+        "num_timesteps": trained["num_timesteps"],
     }
+
+
+def _load_trained(spec: RunSpec, folder: str) -> dict[str, Any] | None:
+    """The training checkpoint of this exact run in ``folder`` (model saved, curve recorded), or None."""
+    path = os.path.join(folder, TRAINED_FILE)
+    if not (os.path.exists(path) and os.path.exists(os.path.join(folder, MODEL_FILE))):
+        return None
+    with open(path) as f:
+        trained = json.load(f)
+    return trained if trained.get("spec") == spec.to_dict() else None
 
 
 def methods_to_train(rows: Sequence[str]) -> list[str]:
