@@ -236,3 +236,70 @@ def test_infer_returns_convex_weights_and_source_errors():
     assert all(p.requires_grad for p in explainer.parameters()), "theta left frozen"
     no_sources = infer_task_representation(explainer, datasets["a"], zs, n_updates=2)
     assert no_sources.source_errors == {}
+
+
+# -- the Navigation case study (paper Section 3) -----------------------------------------------------
+def _navigation_explainer(steps: int, updates: int, batch_size: int):
+    from sb3_mattar.common.vec_env import make_team_vec_env
+
+    ids = [f"mattar/Navigation-{k}-v0" for k in range(8)]
+    data = {k: collect_random_transitions(make_team_vec_env(k, n_envs=8), steps, seed=i) for i, k in enumerate(ids)}
+    zs = dict(zip(ids, orthonormal_representations(8, 32, seed=0), strict=True))
+    th.manual_seed(0)
+    explainer = RepresentationExplainer(data[ids[0]].layout)
+    train_explainer(explainer, data, zs, n_updates=updates, batch_size=batch_size, seed=0)
+    return explainer, data, zs
+
+
+def _check_unseen_goal(explainer, data, zs, k: int, steps: int, n_updates: int):
+    """Unseen goal k lies between source goals k (nearest) and k+1 (second nearest)."""
+    from sb3_mattar.common.vec_env import make_team_vec_env
+
+    new = collect_random_transitions(make_team_vec_env(f"mattar/Navigation-unseen-{k}-v0", n_envs=8), steps, seed=100 + k)
+    # lambda_h=0.01: graded weights; the default 0.1 drives mu to (almost) one source on this task
+    rep = infer_task_representation(explainer, new, zs, n_updates=n_updates, lambda_h=0.01, source_data=data, seed=0)
+    nearest = {f"mattar/Navigation-{k}-v0", f"mattar/Navigation-{(k + 1) % 8}-v0"}
+    top = rep.top(2)
+    assert {name for name, _ in top} == nearest, f"unseen goal {k}: mu {rep.weights}"
+    assert sum(w for _, w in top) >= 0.7, f"unseen goal {k}: mu {rep.weights}"
+    lowest = sorted(rep.source_errors, key=rep.source_errors.get)[:2]
+    assert set(lowest) == nearest, f"unseen goal {k}: source errors {rep.source_errors}"
+    return rep
+
+
+@pytest.fixture(scope="module")
+def small_navigation():
+    with _one_thread():
+        return _navigation_explainer(steps=8_000, updates=400, batch_size=128)
+
+
+class _one_thread:
+    def __enter__(self):
+        self.threads = th.get_num_threads()
+        th.set_num_threads(1)
+
+    def __exit__(self, *exc):
+        th.set_num_threads(self.threads)
+
+
+def test_navigation_unseen_goal_weights_nearest_sources(small_navigation):
+    explainer, data, zs = small_navigation
+    _check_unseen_goal(explainer, data, zs, k=3, steps=8_000, n_updates=200)
+
+
+def test_inferring_on_a_source_recovers_it(small_navigation):
+    explainer, data, zs = small_navigation
+    for source in ("mattar/Navigation-2-v0", "mattar/Navigation-5-v0"):
+        rep = infer_task_representation(explainer, data[source], zs, n_updates=200, seed=0)
+        assert rep.weights[source] >= 0.8, f"{source}: mu {rep.weights}"
+
+
+@pytest.mark.slow
+def test_navigation_case_study_full():
+    with _one_thread():
+        explainer, data, zs = _navigation_explainer(steps=20_000, updates=1000, batch_size=256)
+    for k in (0, 3, 6):
+        _check_unseen_goal(explainer, data, zs, k=k, steps=20_000, n_updates=300)
+    for source in data:
+        rep = infer_task_representation(explainer, data[source], zs, seed=0)
+        assert rep.weights[source] >= 0.8, f"{source}: mu {rep.weights}"

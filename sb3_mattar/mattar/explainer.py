@@ -357,7 +357,12 @@ class RepresentationExplainer(nn.Module):
     :param task_rep_dim: m, the dimension of z.
     :param embed_dim: token embedding and context size.
     :param head_hidden: hidden units of each generated head.
-    :param hyper_hidden: hidden units of the hypernetwork.
+    :param hyper_hidden: hidden units of the hypernetwork; 0 (default) makes it affine, eta = eta_0 + U z.
+        An affine map loses nothing on the sources (orthonormal z_i are linearly independent, so
+        any eta_i can be reached) and makes the mixture z = sum mu_i z_i generate the mixture
+        sum mu_i eta_i of the source forward models, which keeps the transfer objective smooth in
+        mu. On Navigation a ReLU hypernetwork (64 hidden) put 0.997 of mu on the wrong source when
+        inferring on source 5 itself; the affine one recovers all eight sources (>= 0.99).
     :param n_heads: attention heads.
     """
 
@@ -367,7 +372,7 @@ class RepresentationExplainer(nn.Module):
         task_rep_dim: int = 32,
         embed_dim: int = 64,
         head_hidden: int = 32,
-        hyper_hidden: int = 64,
+        hyper_hidden: int = 0,
         n_heads: int = 4,
     ) -> None:
         super().__init__()
