@@ -310,3 +310,18 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
         if result["spec"]["method"] == "mattar":
             mu = result["figures"]["task_reps"][config["unseen"][0]]["weights"]
             assert set(mu) == set(config["sources"]) and sum(mu.values()) == pytest.approx(1.0, abs=1e-4)
+
+
+def test_navigation_case_study_section(tmp_path):
+    out = str(tmp_path / "nav")
+    config = resolve_config("navigation", "tiny", command="test")
+    transfer_benchmark(out, config, run_fn=fake_transfer_run, progress=False)
+    with open(os.path.join(out, "report.md")) as f:
+        report = f.read()
+    case = report.split("## Case study")[1]
+    # unseen-3's goal (12, 10) is nearer source 1's goal (2, 12) than source 0's (2, 7)
+    assert "- unseen-3: nearest source goals 1, 0; largest mu on" in case
+    with open(os.path.join(out, "results.json")) as f:
+        mu = json.load(f)["summary"]["mattar"]["weights"]["mattar/Navigation-unseen-3-v0"]
+    top = max(mu, key=lambda s: mu[s]["mean"])
+    assert f"largest mu on {task_label(top)} ({mu[top]['mean']:.2f})" in case

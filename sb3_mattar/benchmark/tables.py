@@ -120,8 +120,27 @@ def case_study_lines(per_unseen_weights: dict[str, Any], per_unseen_errors: dict
         low = sorted(errors.items(), key=lambda kv: kv[1]["mean"])[:2]
         top_text = ", ".join(f"{task_label(s)} ({v['mean']:.2f})" for s, v in top)
         low_text = ", ".join(f"{task_label(s)} ({v['mean']:.3g})" for s, v in low) or MISSING
-        lines.append(f"- {task_label(unseen)}: largest mu on {top_text}; lowest prediction error on {low_text}")
+        nearest = ", ".join(task_label(s) for s in nearest_goals(unseen, list(weights))[:2]) or MISSING
+        lines.append(
+            f"- {task_label(unseen)}: nearest source goals {nearest}; largest mu on {top_text}; "
+            f"lowest prediction error on {low_text}"
+        )
     return lines
+
+
+def nearest_goals(task: str, sources: Sequence[str]) -> list[str]:
+    """Source tasks ordered by the distance of their goal cell to ``task``'s (tasks with a ``goal``)."""
+    from sb3_mattar.envs import TASKS
+
+    def goal(t: str) -> np.ndarray | None:
+        cell = TASKS.get(t, (None, {}))[1].get("goal")
+        return None if cell is None else np.asarray(cell, dtype=np.float64)
+
+    target = goal(task)
+    with_goal = [s for s in sources if goal(s) is not None]
+    if target is None:
+        return []
+    return sorted(with_goal, key=lambda s: float(np.linalg.norm(goal(s) - target)))
 
 
 def _row(cells: Sequence[str]) -> str:
