@@ -82,6 +82,10 @@ class MATTAR(BaseAlgorithm):
     Time limits are not terminal states: a truncated episode bootstraps from its last observation,
     a terminated one does not.
 
+    Speed: the networks run whole episode batches at once (see :class:`PINPolicy`). torch's thread
+    count is left to the user; on a small or shared CPU ``th.set_num_threads(1)`` is much faster
+    than the default (``benchmarks/train_throughput.py`` measures both).
+
     :param policy: ``"PINPolicy"`` or a policy class.
     :param env: the source task(s): one env id / TeamEnv / PettingZoo ParallelEnv / VecEnv, or a list.
     :param learning_rate: learning rate (constant or schedule of the remaining progress).
