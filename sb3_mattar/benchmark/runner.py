@@ -14,8 +14,10 @@ dictionary the run returned, so the tables built from any backend are the same.
 from __future__ import annotations
 
 import concurrent.futures
+import json
 import multiprocessing
 import os
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -88,6 +90,33 @@ def _local_results(
             yield futures[future], (error if error is not None else future.result())
 
 
+class _ProgressWatcher:
+    """Shows the env steps of the running runs (their ``progress.json``) beside the grid's progress bar."""
+
+    def __init__(self, folders: Sequence[str], bar: tqdm, interval_s: float = 5.0) -> None:
+        self.folders, self.bar, self.interval_s = list(folders), bar, interval_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            steps = total = 0
+            for folder in self.folders:
+                try:
+                    with open(os.path.join(folder, "progress.json")) as f:
+                        progress = json.load(f)
+                except (OSError, ValueError):
+                    continue
+                steps, total = steps + progress["steps"], total + progress["total"]
+            if total:
+                self.bar.set_postfix_str(f"training steps of the runs started: {steps:,}/{total:,}")
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 def run_grid(
     specs: Sequence[RunSpec],
     out_dir: str,
@@ -137,6 +166,7 @@ def run_grid(
 
     failures = []
     with tqdm(total=len(specs), initial=len(results), desc="benchmark runs", unit="run", disable=not progress) as bar:
+        watcher = _ProgressWatcher([folder for _, folder in todo], bar) if progress and todo else None
         for spec, outcome in stream:
             if isinstance(outcome, BaseException):
                 failures.append((spec.name, outcome))
@@ -145,6 +175,8 @@ def run_grid(
                 write_json(os.path.join(run_dir(out_dir, spec), RESULT_FILE), outcome)
                 results[spec.name] = outcome
             bar.update()
+        if watcher is not None:
+            watcher.stop()
     if failures:
         details = "\n".join(f"- {name}:\n{''.join(traceback.format_exception(error))}" for name, error in failures)
         raise RunFailedError(f"{len(failures)} of {len(specs)} runs failed (the others are stored):\n{details}")

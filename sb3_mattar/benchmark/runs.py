@@ -14,13 +14,14 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from sb3_mattar.benchmark.profiles import METHODS, Method, get_method
 from sb3_mattar.benchmark.spec import RunSpec, write_json
 
 MODEL_FILE = "model.zip"
 TRAINED_FILE = "trained.json"
+PROGRESS_FILE = "progress.json"
 METRICS = ("success_rate", "mean_return", "mean_length")
 # Offset of the evaluation envs' seeds, so evaluation never replays the training envs' episodes.
 EVAL_SEED_OFFSET = 100_000
@@ -83,6 +84,27 @@ class LearningCurveCallback(BaseCallback):
 
     def to_dict(self) -> dict[str, Any]:
         return {"steps": list(self.steps), "success": {t: list(v) for t, v in self.success.items()}}
+
+
+class ProgressFileCallback(BaseCallback):
+    """Write ``{"steps", "total"}`` to ``progress.json`` now and then, for the grid's progress bar.
+
+    :param folder: the run's folder.
+    :param total: env steps this ``learn`` call will take.
+    :param every: env steps between two writes.
+    """
+
+    def __init__(self, folder: str, total: int, every: int | None = None) -> None:
+        super().__init__(verbose=0)
+        self.path, self.total = os.path.join(folder, PROGRESS_FILE), total
+        self.every = every or max(1_000, total // 100)
+        self._next = 0
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            write_json(self.path, {"steps": int(self.num_timesteps), "total": self.total})
+            self._next = self.num_timesteps + self.every
+        return True
 
 
 # -- MATTAR calls --------------------------------------------------------------------------------
@@ -151,7 +173,7 @@ def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
         model = new_model(spec.sources, method, spec)
         curve = LearningCurveCallback(spec.sources, spec.curve_every, spec.curve_episodes, eval_seed)
         start = time.perf_counter()
-        model.learn(spec.timesteps, callback=curve)
+        model.learn(spec.timesteps, callback=CallbackList([curve, ProgressFileCallback(folder, spec.timesteps)]))
         timing = {"train": time.perf_counter() - start - curve.eval_time_s, "curve_eval": curve.eval_time_s}
         model.save(os.path.join(folder, MODEL_FILE))
         # A checkpoint: if adapting or evaluating fails, a rerun starts from the trained model.
