@@ -83,7 +83,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repr-steps", type=int, default=50_000, help="random-policy steps per source task")
     parser.add_argument("--adapt-steps", type=int, default=50_000, help="random-policy steps on the unseen task")
-    parser.add_argument("--updates", type=int, default=1500, help="explainer training updates")
+    parser.add_argument("--updates", type=int, default=800, help="explainer training updates")
     parser.add_argument("--infer-updates", type=int, default=300)
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--task-rep-dim", type=int, default=32)

@@ -685,7 +685,7 @@ def infer_task_representation(
     task_id: str | None = None,
     progress_bar: bool = False,
     seed: int | None = None,
-    batch_size: int = 1024,
+    batch_size: int = 512,
     eval_size: int = 4096,
 ) -> TaskRepresentation:
     """Fit an unseen task's z as a convex combination of the source representations (paper Section 2.1).
