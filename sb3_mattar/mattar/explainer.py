@@ -330,7 +330,7 @@ def _apply_head(x: th.Tensor, params: list[th.Tensor]) -> th.Tensor:
     """A generated two-layer head on ``x [..., in_dim]``: one batched matmul per layer for the whole batch.
 
     With one parameter set per task (a leading ``T`` dimension on the parameters and on ``x``),
-    each task's samples use their own set through broadcasting batched matmuls.
+    each task's samples use their own set through ``th.baddbmm``.
     """
     w1, b1, w2, b2 = params
     if w1.dim() == 2:
@@ -381,7 +381,14 @@ class RepresentationExplainer(nn.Module):
         self.layout = layout
         self.task_rep_dim = task_rep_dim
         d = embed_dim
-        self.hparams = {"task_rep_dim": task_rep_dim, "embed_dim": d, "head_hidden": head_hidden, "hyper_hidden": hyper_hidden}
+        # constructor arguments besides the layout, to rebuild the explainer when loading a model
+        self.hparams = {
+            "task_rep_dim": task_rep_dim,
+            "embed_dim": d,
+            "head_hidden": head_hidden,
+            "hyper_hidden": hyper_hidden,
+            "n_heads": n_heads,
+        }
         # token types and their input/output widths; a target token carries one extra "targeted" flag
         out_widths = {OWN: layout.own_width + layout.obs_global}
         in_widths = {OWN: out_widths[OWN] + layout.n_basic_actions}
@@ -499,11 +506,12 @@ class RepresentationExplainer(nn.Module):
         over tokens, so that tasks of different team sizes weigh alike in the phase-1 sum and the
         transfer objective has the same scale (hence the same sensible ``lambda_h``) for any team.
 
-        Absent entities: a *state* token that is all zero at t and t+1 does not exist (padding, a
-        dead unit: the state is fully observed) and is masked. *Observation* tokens all count,
-        including an unseen entity that stays unseen: "zero stays zero" vs "becomes visible"
-        (e.g. the Navigation goal coming into sight) is part of the dynamics that tells tasks
-        apart. An agent whose whole observation is zero (dead) is left out.
+        Absent entities: a *state* token that is all zero at t and t+1 is masked: a unit that is
+        dead or padding (or, in Navigation, the goal while no agent sees it); a token that
+        appears (zero -> nonzero, e.g. the goal coming into sight) or vanishes is a real target.
+        *Observation* tokens all count, including an unseen entity that stays unseen: for agent
+        j, "zero stays zero" vs "becomes visible" is part of the dynamics that tells tasks apart.
+        An agent whose whole observation is zero (dead) is left out.
 
         :param batch: dict with ``obs, state, actions, next_obs, next_state, reward`` tensors
             (:meth:`TransitionData.batch`).
