@@ -26,6 +26,7 @@ from sb3_mattar.common.layout import EntityLayout, LayoutError
 from sb3_mattar.common.utils import make_task_vec_env, task_episode_limit, task_id_of, task_layout
 from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer
 from sb3_mattar.mattar.policies import _MASKED, PINPolicy
+from sb3_mattar.mattar.representation import RepresentationMixin
 from sb3_mattar.mattar.task_rep import orthonormal_representations
 
 SelfMATTAR = TypeVar("SelfMATTAR", bound="MATTAR")
@@ -63,7 +64,7 @@ class TaskRunner:
         self.n_episodes = 0
 
 
-class MATTAR(BaseAlgorithm):
+class MATTAR(RepresentationMixin, BaseAlgorithm):
     """Multi-Agent Task TrAnsfer via task Representation (MATTAR), policy side.
 
     Value decomposition (QMIX with a population-invariant network, :class:`PINPolicy`) trained on
@@ -145,6 +146,13 @@ class MATTAR(BaseAlgorithm):
         lambda1: float = 1.0,
         lambda2: float = 10.0,
         lambda_h: float = 0.1,
+        repr_updates: int = 2000,
+        repr_batch_size: int = 256,
+        repr_learning_rate: float = 1e-3,
+        adapt_updates: int = 300,
+        adapt_learning_rate: float = 0.05,
+        explainer_kwargs: dict[str, Any] | None = None,
+        sources: Sequence[GymEnv | str] | None = None,
         obs_dtype: str = "float32",
         vec_env_cls: type[VecEnv] | None = None,
         env_kwargs: dict[str, Any] | None = None,
@@ -190,6 +198,17 @@ class MATTAR(BaseAlgorithm):
         self.lambda1 = lambda1
         self.lambda2 = lambda2
         self.lambda_h = lambda_h
+        self.repr_updates = repr_updates
+        self.repr_batch_size = repr_batch_size
+        self.repr_learning_rate = repr_learning_rate
+        self.adapt_updates = adapt_updates
+        self.adapt_learning_rate = adapt_learning_rate
+        self.explainer_kwargs = dict(explainer_kwargs or {})
+        self.explainer = None
+        # task id -> TaskRepresentation.to_dict() of every task adapt() registered (saved)
+        self.task_representations: dict[str, dict[str, Any]] = {}
+        self.repr_loss: dict[str, float] = {}
+        self._source_data: dict[str, Any] = {}
         self.obs_dtype = obs_dtype
         self.vec_env_cls = vec_env_cls
         self.env_kwargs = env_kwargs
@@ -206,7 +225,8 @@ class MATTAR(BaseAlgorithm):
         self._runners: dict[str, TaskRunner] = {}
 
         if env is not None:
-            self._set_training_tasks(env)
+            extra = list(sources or [])
+            self._set_training_tasks([*(env if isinstance(env, (list, tuple)) else [env]), *extra])
         elif _init_setup_model:
             raise ValueError("MATTAR needs at least one source task (env=...)")
         if _init_setup_model:
@@ -228,6 +248,7 @@ class MATTAR(BaseAlgorithm):
             use_task_rep=self.use_task_rep,
             **self.policy_kwargs,
         ).to(self.device)
+        self._setup_explainer()
 
     def set_random_seed(self, seed: int | None = None) -> None:
         if seed is None:
@@ -236,14 +257,6 @@ class MATTAR(BaseAlgorithm):
         self._rng = np.random.default_rng(seed)
         for k, runner in enumerate(self._runners.values()):
             runner.vec_env.seed(seed + 1000 * k)
-
-    def _setup_representation(self) -> None:
-        """Phase 1 (representation learning) hook, run once by ``learn()`` when ``use_task_rep``.
-
-        A no-op for now: the source z are fixed at registration, so the policy trains without the
-        explainer. The explainer integration fills this in (random-policy collection of
-        ``repr_steps`` per source task and explainer training with ``lambda1``/``lambda2``).
-        """
 
     def _make_vec_env(self, env: Any, n_envs: int | None = None, seed: int | None = None) -> VecEnv:
         return make_task_vec_env(
@@ -467,8 +480,8 @@ class MATTAR(BaseAlgorithm):
             obs = runner.last_obs
             self.exploration_rate = self._epsilon()
             actions, runner.hidden = self.policy.act(
-                th.as_tensor(obs["obs"], dtype=th.float32),
-                th.as_tensor(obs["action_mask"]).bool(),
+                th.as_tensor(obs["obs"], dtype=th.float32, device=self.device),
+                th.as_tensor(obs["action_mask"], device=self.device).bool(),
                 layout,
                 z,
                 runner.hidden,
@@ -807,10 +820,13 @@ class MATTAR(BaseAlgorithm):
                 runner.vec_env.seed(self.seed + 1000 * k)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_runners", "_rng"]
+        return [*super()._excluded_save_params(), "_runners", "_rng", "_source_data", "explainer"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        return ["policy", "policy.optimizer"], []
+        state_dicts = ["policy", "policy.optimizer"]
+        if self.explainer is not None:
+            state_dicts.append("explainer")
+        return state_dicts, []
 
     @classmethod
     def load(  # type: ignore[override]

@@ -393,10 +393,10 @@ class PINPolicy(BasePolicy):
         """
         q, hidden = self.agent_net(obs.unsqueeze(1), layout, z, hidden)
         q = q.squeeze(1).masked_fill(~avail, _MASKED)
-        actions = q.argmax(dim=-1).numpy()
+        actions = q.argmax(dim=-1).cpu().numpy()
         if epsilon > 0.0:
             assert rng is not None, "epsilon-greedy needs a random generator"
-            avail_np = avail.numpy()
+            avail_np = avail.cpu().numpy()
             # a uniform choice among available actions: argmax of uniform noise restricted to them
             random_actions = np.where(avail_np, rng.random(avail_np.shape), -1.0).argmax(axis=-1)
             explore = rng.random(actions.shape) < epsilon
