@@ -65,7 +65,7 @@ class TaskRunner:
 
 
 class MATTAR(RepresentationMixin, BaseAlgorithm):
-    """Multi-Agent Task TrAnsfer via task Representation (MATTAR), policy side.
+    """Multi-agent policy transfer via task relationship modeling (MATTAR).
 
     Value decomposition (QMIX with a population-invariant network, :class:`PINPolicy`) trained on
     several source tasks at once, each conditioned on its fixed task representation z (random
@@ -108,7 +108,17 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
     :param repr_steps: random-policy samples per source task for phase 1 (representation learning).
     :param lambda1: weight of the observation prediction loss of the explainer.
     :param lambda2: weight of the reward prediction loss of the explainer.
-    :param lambda_h: weight of the entropy term when inferring an unseen task's z.
+    :param lambda_h: weight of the entropy term when inferring an unseen task's z; the objective is
+        ``loss + lambda_h * H(mu)``, so a positive value *minimises* the entropy (a sparse mu).
+    :param repr_updates: explainer training steps in phase 1 (each sums the loss over all sources).
+    :param repr_batch_size: transitions per source task per explainer training step.
+    :param repr_learning_rate: Adam learning rate of the explainer.
+    :param adapt_updates: optimisation steps on mu when inferring a task's representation.
+    :param adapt_learning_rate: Adam learning rate of mu's logits.
+    :param explainer_kwargs: constructor arguments of the
+        :class:`~sb3_mattar.mattar.explainer.RepresentationExplainer` (sizes, hypernetwork).
+    :param sources: more source tasks, trained on besides ``env`` (rl-zoo passes ``env`` itself and
+        the YAML lists the other sources here).
     :param obs_dtype: storage dtype of observations and states in the buffers (``"float32"`` or ``"float16"``).
     :param vec_env_cls: VecEnv class for the task copies (default: the family's fast TeamVecEnv / DummyVecEnv).
     :param env_kwargs: keyword arguments to build envs given by id.
@@ -844,6 +854,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             path, env=None, device=device, custom_objects=custom_objects, print_system_info=print_system_info, **kwargs
         )
         model._runners = {}
+        model._source_data = {}
         if env is not None:
             model.set_env(env)
         return model

@@ -1,0 +1,227 @@
+"""MATTAR's task-representation side: phase 1 (explainer training) and transfer (``adapt``).
+
+Kept apart from the value-decomposition learner in ``mattar.py``: this mixin owns the
+representation explainer, the random-policy data and the tasks' inferred representations, and
+talks to the learner only through its task registry (``register_task``, ``task_registry``).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from sb3_mattar.common.utils import task_episode_limit, task_id_of, task_layout
+from sb3_mattar.mattar.explainer import (
+    RepresentationExplainer,
+    TransitionData,
+    collect_random_transitions,
+    infer_task_representation,
+    train_explainer,
+)
+from sb3_mattar.mattar.task_rep import TaskRepresentation
+
+# source samples kept to report the forward model's per-source error at transfer (Figure 3a)
+_SOURCE_ERROR_SAMPLES = 4096
+
+
+class RepresentationMixin:
+    """Phase 1 and transfer for :class:`~sb3_mattar.MATTAR` (see the class docstring for the parameters)."""
+
+    explainer: RepresentationExplainer | None
+    task_representations: dict[str, dict[str, Any]]
+
+    # -- construction --------------------------------------------------------------------------
+    def _setup_explainer(self) -> None:
+        """Build the explainer (before training, and before ``load`` restores its weights)."""
+        self.explainer = None
+        if self.use_task_rep:
+            kwargs = {"task_rep_dim": self.task_rep_dim, **self.explainer_kwargs}
+            self.explainer = RepresentationExplainer(self.model_layout, **kwargs).to(self.device)
+
+    # -- phase 1 --------------------------------------------------------------------------------
+    def _setup_representation(self) -> None:
+        """Phase 1: collect ``repr_steps`` random-policy steps per source task, train the explainer.
+
+        The source z stay fixed (they were set at registration); only theta learns. Runs once, the
+        first time ``learn()`` is called with ``use_task_rep=True``.
+        """
+        datasets: dict[str, TransitionData] = {}
+        for k, (task_id, runner) in enumerate(self._runners.items()):
+            if not runner.info.is_source:
+                continue
+            seed = None if self.seed is None else self.seed + 7919 + k
+            if self.verbose >= 1:
+                print(f"Phase 1: collecting {self.repr_steps} random-policy steps on {task_id}")
+            datasets[task_id] = collect_random_transitions(
+                runner.vec_env, self.repr_steps, seed=seed, progress_bar=self.verbose >= 1, task_id=task_id
+            )
+            # the VecEnv was stepped by the random policy: start fresh episodes for the policy
+            runner.last_obs = None
+        self._last_obs = None
+        if not datasets:
+            return
+        zs = {task_id: self.task_registry[task_id].z for task_id in datasets}
+        # SB3's logger exists only after _setup_learn; phase 1 runs before it
+        logger = getattr(self, "_logger", None)
+        history = train_explainer(
+            self.explainer,
+            datasets,
+            zs,
+            n_updates=self.repr_updates,
+            batch_size=self.repr_batch_size,
+            lr=self.repr_learning_rate,
+            lambda1=self.lambda1,
+            lambda2=self.lambda2,
+            logger=logger,
+            progress_bar=self.verbose >= 1,
+            seed=self.seed,
+        )
+        self.repr_loss = {task_id: float(curve[-1]) for task_id, curve in history.items() if curve}
+        if self.verbose >= 1:
+            for task_id, loss in self.repr_loss.items():
+                print(f"Phase 1: forward-model loss on {task_id}: {loss:.4f}")
+        self._source_data = {task_id: _subset(data, _SOURCE_ERROR_SAMPLES, self.seed) for task_id, data in datasets.items()}
+
+    # -- transfer -------------------------------------------------------------------------------
+    def infer_task_representation(
+        self,
+        env_or_data: Any,
+        steps: int = 50_000,
+        seed: int | None = None,
+        n_updates: int | None = None,
+        progress_bar: bool = False,
+    ) -> TaskRepresentation:
+        """Infer a task's representation z = sum_i mu_i z_i with the explainer frozen (paper Section 2.1).
+
+        Minimises the forward model's prediction loss on the task's random-policy data plus
+        ``lambda_h * H(mu)`` (entropy minimised: a sparse mu). Does not register the task (see
+        :meth:`adapt`).
+
+        :param env_or_data: the task (env id, TeamEnv, PettingZoo env, VecEnv) or its
+            :class:`~sb3_mattar.mattar.explainer.TransitionData`.
+        :param steps: random-policy env steps to collect when given an env.
+        :param seed: seed of collection and inference (default: the model's).
+        :param n_updates: optimisation steps on mu (default ``adapt_updates``).
+        :param progress_bar: show progress of collection and inference.
+        :return: the :class:`TaskRepresentation` (``weights``, ``z``, ``loss_curve``, ``source_errors``).
+        """
+        data, _ = self._transfer_data(env_or_data, steps, seed, progress_bar)
+        return self._infer(data, seed, n_updates, progress_bar)
+
+    def adapt(
+        self,
+        env: Any,
+        steps: int = 50_000,
+        seed: int | None = None,
+        n_updates: int | None = None,
+        progress_bar: bool = False,
+    ) -> TaskRepresentation:
+        """Transfer to a (possibly unseen) task: collect, infer its z, register it for ``predict`` / ``evaluate``.
+
+        The task is registered under its id with the inferred z (``task_rep="zero"`` feeds z = 0 to
+        the policy instead, the paper's "0 task rep." ablation); the representation is kept in
+        ``task_representations`` and saved with the model. A source task keeps its fixed z: its
+        inferred representation is returned (useful as a check) but not registered.
+
+        :param env: the task: env id, TeamEnv, PettingZoo env or VecEnv.
+        :param steps: random-policy env steps to collect (paper: 50k).
+        :param seed: seed of collection and inference (default: the model's).
+        :param n_updates: optimisation steps on mu (default ``adapt_updates``).
+        :param progress_bar: show progress of collection and inference.
+        :return: the :class:`TaskRepresentation`.
+        """
+        data, vec_env = self._transfer_data(env, steps, seed, progress_bar)
+        rep = self._infer(data, seed, n_updates, progress_bar)
+        info = self.task_registry.get(rep.task_id)
+        if info is not None and info.is_source:
+            warnings.warn(f"{rep.task_id!r} is a source task: its fixed z is kept, the inferred one is only returned")
+        else:
+            episode_limit = task_episode_limit(vec_env) if vec_env is not None else None
+            self.register_task(rep.task_id, rep.z, layout=data.layout, episode_limit=episode_limit)
+            self.task_representations[rep.task_id] = rep.to_dict()
+        if vec_env is not None and vec_env is not env:
+            vec_env.close()
+        if self.verbose >= 1:
+            print(f"Adapted to {rep.task_id}: " + ", ".join(f"{k} {v:.2f}" for k, v in rep.top(len(rep.weights))))
+        return rep
+
+    def get_task_representation(self, task_id: str) -> TaskRepresentation:
+        """The representation ``adapt`` inferred for ``task_id``."""
+        if task_id not in self.task_representations:
+            raise KeyError(f"no adapted task {task_id!r}; adapted tasks: {sorted(self.task_representations)}")
+        return TaskRepresentation.from_dict(self.task_representations[task_id])
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _check_transfer_ready(self) -> None:
+        if not self.use_task_rep:
+            raise ValueError(
+                "this model has use_task_rep=False (the 'w/o task rep.' ablation): there is no task representation "
+                "to infer; evaluate the policy on the new task directly"
+            )
+        if not self.representation_ready:
+            raise ValueError("the explainer is not trained yet: call learn() on the source tasks before adapt()")
+
+    def _transfer_data(
+        self, env_or_data: Any, steps: int, seed: int | None, progress_bar: bool
+    ) -> tuple[TransitionData, Any]:
+        self._check_transfer_ready()
+        seed = self.seed if seed is None else seed
+        if isinstance(env_or_data, TransitionData):
+            self._check_layout(env_or_data.layout, env_or_data.task_id or "the data")
+            return env_or_data, None
+        if steps < 1:
+            raise ValueError(f"steps must be >= 1, got {steps}")
+        vec_env = self._make_vec_env(env_or_data, seed=seed)
+        task_id = task_id_of(env_or_data, vec_env, default="unseen-task")
+        # a clear error before spending time on collection
+        self._check_layout(task_layout(vec_env), task_id)
+        data = collect_random_transitions(vec_env, steps, seed=seed, progress_bar=progress_bar, task_id=task_id)
+        return data, vec_env
+
+    def _infer(self, data: TransitionData, seed: int | None, n_updates: int | None, progress_bar: bool) -> TaskRepresentation:
+        source_zs = {task_id: info.z for task_id, info in self.task_registry.items() if info.is_source}
+        return infer_task_representation(
+            self.explainer,
+            data,
+            source_zs,
+            n_updates=n_updates or self.adapt_updates,
+            lr=self.adapt_learning_rate,
+            lambda_h=self.lambda_h,
+            lambda1=self.lambda1,
+            lambda2=self.lambda2,
+            source_data=self._source_data_for_errors(source_zs),
+            task_id=data.task_id,
+            progress_bar=progress_bar,
+            seed=self.seed if seed is None else seed,
+        )
+
+    def _source_data_for_errors(self, source_zs: Mapping[str, np.ndarray]) -> dict[str, TransitionData] | None:
+        """Source samples for the per-source errors; after ``load`` they are collected again (a few thousand steps)."""
+        missing = [task_id for task_id in source_zs if task_id not in self._source_data]
+        for task_id in missing:
+            try:
+                vec_env = self._make_vec_env(task_id, seed=self.seed)
+            except Exception as e:  # a source given as an object cannot be rebuilt from its id
+                warnings.warn(f"no per-source error for {task_id!r}: cannot rebuild the task ({e})")
+                continue
+            self._source_data[task_id] = collect_random_transitions(
+                vec_env, _SOURCE_ERROR_SAMPLES, seed=self.seed, task_id=task_id
+            )
+            vec_env.close()
+        return {k: v for k, v in self._source_data.items() if k in source_zs} or None
+
+
+def _subset(data: TransitionData, n: int, seed: int | None) -> TransitionData:
+    """A random subset of ``n`` transitions (all of them if there are fewer)."""
+    if len(data) <= n:
+        return data
+    idx = np.sort(np.random.default_rng(seed).choice(len(data), size=n, replace=False))
+    fields = {}
+    for name, value in vars(data).items():
+        is_rows = isinstance(value, np.ndarray) and value.shape[:1] == (len(data),)
+        fields[name] = value[idx] if is_rows else value
+    return type(data)(**fields)
+

@@ -1,0 +1,94 @@
+# rl-baselines3-zoo hyperparameters for MATTAR, keyed by the gymnasium id given to --env.
+# The --env task is the first source task; `sources` lists the others (paper budgets: 2M policy
+# steps, 50k random-policy steps per source for the representation explainer).
+# Train:  python -m sb3_mattar.zoo train --algo mattar --env mattar/Spread-4-v0 -conf zoo_configs/mattar.yml
+# Ablations with the same keys: zoo_configs/mattar_zero_rep.yml ("0 task rep."),
+# zoo_configs/mattar_no_rep.yml ("w/o task rep.").
+# Ablation '0 task rep.': the same training, z = 0 fed to the policy at transfer.
+
+mattar/Spread-4-v0:
+  policy: PINPolicy
+  n_timesteps: !!float 2000000.0
+  n_envs: 8
+  monitor_kwargs: dict(info_keywords=('is_success',))
+  sources:
+    - mattar/Spread-2-v0
+    - mattar/Spread-7-v0
+    - mattar/Spread-9-v0
+  learning_rate: !!float 5e-4
+  batch_size: 32
+  buffer_size: 5000
+  target_update_interval: 200
+  exploration_steps: 50000
+  task_rep_dim: 32
+  repr_steps: 50000
+  lambda_h: 0.1
+  task_rep: zero
+
+mattar/Gather-4-v0:
+  policy: PINPolicy
+  n_timesteps: !!float 2000000.0
+  n_envs: 8
+  monitor_kwargs: dict(info_keywords=('is_success',))
+  sources:
+    - mattar/Gather-2-v0
+    - mattar/Gather-7-v0
+    - mattar/Gather-9-v0
+  learning_rate: !!float 5e-4
+  batch_size: 32
+  buffer_size: 5000
+  target_update_interval: 200
+  exploration_steps: 50000
+  task_rep_dim: 32
+  repr_steps: 50000
+  lambda_h: 0.1
+  task_rep: zero
+
+mattar/Navigation-0-v0:
+  policy: PINPolicy
+  n_timesteps: !!float 500000.0
+  n_envs: 8
+  monitor_kwargs: dict(info_keywords=('is_success',))
+  sources:
+    - mattar/Navigation-1-v0
+    - mattar/Navigation-2-v0
+    - mattar/Navigation-3-v0
+    - mattar/Navigation-4-v0
+    - mattar/Navigation-5-v0
+    - mattar/Navigation-6-v0
+    - mattar/Navigation-7-v0
+  learning_rate: !!float 5e-4
+  batch_size: 32
+  buffer_size: 5000
+  target_update_interval: 200
+  exploration_steps: 50000
+  task_rep_dim: 32
+  repr_steps: 50000
+  lambda_h: 0.1
+  task_rep: zero
+
+mattar/MPESpread-3-v0:
+  policy: PINPolicy
+  n_timesteps: !!float 2000000.0
+  n_envs: 8
+  monitor_kwargs: dict(info_keywords=('is_success',))
+  sources:
+    - mattar/MPESpread-2-v0
+    - mattar/MPESpread-4-v0
+  learning_rate: !!float 5e-4
+  batch_size: 32
+  buffer_size: 5000
+  target_update_interval: 200
+  exploration_steps: 50000
+  task_rep_dim: 32
+  repr_steps: 50000
+  lambda_h: 0.1
+  task_rep: zero
+
+# Any other mattar/ id: trained alone (no extra sources).
+default:
+  policy: PINPolicy
+  n_timesteps: !!float 1e6
+  n_envs: 8
+  monitor_kwargs: dict(info_keywords=('is_success',))
+  task_rep: zero
