@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import importlib.util
 import subprocess
 import sys
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from pettingzoo.test import parallel_api_test
 
+from sb3_mattar.common.team_env import TeamEnv
+from sb3_mattar.common.vec_env import TeamVecEnv, make_team_vec_env
 from sb3_mattar.envs.smax import (
     N_BASIC_ACTIONS,
     SMAX_MAPS,
@@ -19,12 +23,17 @@ from sb3_mattar.envs.smax import (
     SMAX_SZ_SOURCES,
     SMAX_SZ_UNSEEN,
     STOP_ACTION,
+    SMAXParallelEnv,
+    get_simulator,
     parse_map,
     smax_env_id,
     smax_layout,
 )
+from sb3_mattar.envs.smax_vec_env import SMAXVecEnv
 
 MOVE_RIGHT = 1  # SMAX's move towards +x, where the enemies start
+# the tests below the layout ones run JaxMARL (CI installs the smax extra)
+needs_jaxmarl = pytest.mark.skipif(importlib.util.find_spec("jaxmarl") is None, reason="needs pip install 'sb3_mattar[smax]'")
 
 
 # -- no JAX needed ---------------------------------------------------------------------------------
@@ -66,14 +75,23 @@ def test_transfer_profiles_are_registered_maps():
     assert not set(SMAX_SZ_SOURCES) & set(SMAX_SZ_UNSEEN)
 
 
-def test_registration_imports_no_jax():
+def test_registration_needs_no_jax_and_making_says_what_to_install():
+    # a Python without JaxMARL: the ids are still registered, JAX is never imported, and making
+    # an env says which extra to install
     code = (
-        "import sys, gymnasium, sb3_mattar; "
-        "assert 'mattar/SMAX-3m-v0' in gymnasium.registry; "
-        "print(any(m.split('.')[0] in ('jax', 'jaxmarl') for m in sys.modules))"
+        "import sys; sys.modules['jaxmarl'] = None\n"
+        "import gymnasium, sb3_mattar\n"
+        "assert 'mattar/SMAX-3m-v0' in gymnasium.registry\n"
+        "print(any(m.split('.')[0] in ('jax', 'jaxmarl') for m in sys.modules if sys.modules[m] is not None))\n"
+        "try:\n"
+        "    gymnasium.make('mattar/SMAX-3m-v0')\n"
+        "except ImportError as err:\n"
+        "    print(err)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    lines = out.stdout.strip().splitlines()
+    assert lines[0] == "False"
+    assert "pip install 'sb3_mattar[smax]'" in lines[1]
 
 
 def test_mmm_ids_raise_why():
@@ -81,16 +99,7 @@ def test_mmm_ids_raise_why():
         gym.make("mattar/SMAX-MMM-v0")
 
 
-# -- with JaxMARL (CI installs the smax extra) ---------------------------------------------------
-jaxmarl = pytest.importorskip("jaxmarl")
-jax = pytest.importorskip("jax")
-
-from pettingzoo.test import parallel_api_test  # noqa: E402
-
-from sb3_mattar.common.team_env import TeamEnv  # noqa: E402
-from sb3_mattar.common.vec_env import TeamVecEnv, make_team_vec_env  # noqa: E402
-from sb3_mattar.envs.smax import SMAXParallelEnv, get_simulator  # noqa: E402
-from sb3_mattar.envs.smax_vec_env import SMAXVecEnv  # noqa: E402
+# -- with JaxMARL ---------------------------------------------------------------------------------
 
 
 @pytest.fixture(scope="module")
@@ -112,10 +121,12 @@ def random_actions(mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return scores.argmax(-1)
 
 
+@needs_jaxmarl
 def test_parallel_api(env3m):
     parallel_api_test(env3m, num_cycles=200)
 
 
+@needs_jaxmarl
 def test_obs_state_widths_match_layout(env3m):
     obs, infos = env3m.reset(seed=0)
     layout = env3m.layout
@@ -128,6 +139,7 @@ def test_obs_state_widths_match_layout(env3m):
     assert np.all(groups["ally"][..., 0] == 1)  # allies start together: visible
 
 
+@needs_jaxmarl
 def test_action_mask_matches_smax(env3m):
     rng = np.random.default_rng(0)
     obs, infos = env3m.reset(seed=1)
@@ -137,7 +149,7 @@ def test_action_mask_matches_smax(env3m):
         mask = np.stack([infos[a]["action_mask"] for a in env3m.possible_agents])
         assert np.array_equal(mask, np.stack([env3m.action_mask(a) for a in env3m.possible_agents]))
         # SMAX's own availability on the same (first and only copy's) JAX state
-        theirs = sim.env.get_avail_actions(jax.tree.map(lambda x: x[0], env3m.core._states))
+        theirs = sim.env.get_avail_actions(sim._jax.tree.map(lambda x: x[0], env3m.core._states))
         assert np.array_equal(mask, np.stack([np.asarray(theirs[a]) for a in sim.env.agents]))
         seen_attack |= bool(mask[:, N_BASIC_ACTIONS:].any())
         actions = dict(zip(env3m.possible_agents, random_actions(mask, rng), strict=True))
@@ -147,6 +159,7 @@ def test_action_mask_matches_smax(env3m):
     assert seen_attack, "no attack became available in 60 steps"
 
 
+@needs_jaxmarl
 def test_dead_agents_stay_with_zero_obs_and_stop_only(env3m):
     obs, infos = env3m.reset(seed=2)
     saw_dead = False
@@ -165,6 +178,7 @@ def test_dead_agents_stay_with_zero_obs_and_stop_only(env3m):
     assert not any(info["is_success"] for info in infos.values())
 
 
+@needs_jaxmarl
 def test_win_detection(env3m):
     team = TeamEnv(env3m)
     outcomes = []
@@ -183,8 +197,9 @@ def test_win_detection(env3m):
     assert any(outcomes), "focus fire never won 3m in 6 episodes"
 
 
+@needs_jaxmarl
 def test_vec_env_contract_and_seeding(env3m):
-    n = 4
+    n = 8  # the copies MATTAR uses below: one compiled batch shape
     vec_env = make_team_vec_env("mattar/SMAX-3m-v0", n_envs=n, seed=7)
     assert isinstance(vec_env, TeamVecEnv)
     assert vec_env.get_attr("layout")[0] == env3m.layout
@@ -219,6 +234,7 @@ def test_vec_env_contract_and_seeding(env3m):
         vec_env.step(np.full((n, 3), N_BASIC_ACTIONS))
 
 
+@needs_jaxmarl
 def test_smax_vec_env_is_a_team_vec_env():
     vec_env = SMAXVecEnv("3m", n_envs=4)
     assert isinstance(vec_env, TeamVecEnv) and vec_env.map_name == "3m"
@@ -226,6 +242,7 @@ def test_smax_vec_env_is_a_team_vec_env():
         SMAXVecEnv(3)  # type: ignore[arg-type]
 
 
+@needs_jaxmarl
 def test_stalker_zealot_map_matches_its_layout():
     env = gym.make("mattar/SMAX-2s3z-v0")
     obs, _ = env.reset(seed=0)
@@ -236,6 +253,7 @@ def test_stalker_zealot_map_matches_its_layout():
     assert own[:2, stalker].all() and own[2:, zealot].all()
 
 
+@needs_jaxmarl
 def test_bad_input_errors(env3m):
     with pytest.raises(ValueError, match="medivac"):
         SMAXParallelEnv("MMM")
@@ -244,3 +262,41 @@ def test_bad_input_errors(env3m):
         env3m.core.step(np.full((1, 3), 8))
     with pytest.raises(ValueError, match="shape"):
         env3m.core.step(np.zeros((2, 3), dtype=np.int64))
+
+
+def random_policy_result(env_id: str, n_episodes: int, seed: int) -> dict[str, float]:
+    """Success rate and mean return of the uniform random policy over available actions."""
+    vec_env = make_team_vec_env(env_id, n_envs=8, seed=seed)
+    rng = np.random.default_rng(seed)
+    obs = vec_env.reset()
+    returns, successes = [], []
+    while len(returns) < n_episodes:
+        obs, _, dones, infos = vec_env.step(random_actions(obs["action_mask"], rng))
+        for i in np.flatnonzero(dones):
+            returns.append(infos[i]["episode"]["r"])
+            successes.append(float(infos[i]["is_success"]))
+    return {"success_rate": float(np.mean(successes[:n_episodes])), "mean_return": float(np.mean(returns[:n_episodes]))}
+
+
+@needs_jaxmarl
+def test_short_learning_run_on_3m_beats_random():
+    from sb3_mattar import MATTAR
+
+    env_id = "mattar/SMAX-3m-v0"
+    model = MATTAR(
+        "PINPolicy",
+        env_id,
+        n_envs=8,
+        use_task_rep=False,
+        exploration_steps=1500,
+        gradient_steps=1.0,
+        batch_size=16,
+        target_update_interval=50,
+        buffer_size=500,
+        seed=0,
+    )
+    model.learn(2500)
+    learned = model.evaluate(env_id, n_episodes=32, seed=1)
+    random = random_policy_result(env_id, n_episodes=32, seed=1)
+    assert learned["success_rate"] > random["success_rate"], (learned, random)
+    assert learned["mean_return"] > random["mean_return"], (learned, random)
