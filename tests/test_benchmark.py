@@ -21,7 +21,6 @@ from sb3_mattar.benchmark.paper import paper_cell
 from sb3_mattar.benchmark.profiles import METHODS, task_label
 from sb3_mattar.benchmark.runs import methods_to_train
 from sb3_mattar.benchmark.suite import finetune_benchmark, transfer_specs
-from sb3_mattar.mattar.mattar import MATTAR
 from sb3_mattar.mattar.task_rep import TaskRepresentation
 
 CELL = re.compile(r"^(\d+\.\d+) ± (\d+\.\d+) / (?:(\d+\.\d+) ± (\d+\.\d+)|n/a)$")
@@ -294,7 +293,6 @@ def test_finetune_two_stages(tmp_path):
     assert len(data["runs"]) == 6
 
 
-@pytest.mark.skipif(not hasattr(MATTAR, "adapt"), reason="MATTAR.adapt is not wired in yet: nothing to transfer with")
 def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
     """The acceptance test: the real MATTAR, the tiny profile, through the command line."""
     out = str(tmp_path / "tiny")
