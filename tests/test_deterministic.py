@@ -11,7 +11,17 @@ from sb3_mattar import MATTAR
 
 
 def run(seed: int, env, task_id: str = "mattar/Spread-2-v0") -> tuple[MATTAR, list[float], np.ndarray]:
-    model = MATTAR("PINPolicy", env(), n_envs=2, batch_size=4, buffer_size=50, target_update_interval=10, seed=seed)
+    model = MATTAR(
+        "PINPolicy",
+        env(),
+        n_envs=2,
+        batch_size=4,
+        buffer_size=50,
+        target_update_interval=10,
+        seed=seed,
+        repr_steps=200,
+        repr_updates=5,
+    )
     logger, writer = recording_logger()
     model.set_logger(logger)
     model.learn(400, log_interval=1)

@@ -16,7 +16,16 @@ from sb3_mattar import MATTAR, LayoutError
 from sb3_mattar.common.vec_env import get_layout, make_team_vec_env
 
 # small and fast: a few hundred steps, tiny batches
-FAST = {"n_envs": 2, "batch_size": 4, "buffer_size": 50, "target_update_interval": 10, "seed": 0}
+# phase 1 kept tiny: these tests are about the policy side
+FAST = {
+    "n_envs": 2,
+    "batch_size": 4,
+    "buffer_size": 50,
+    "target_update_interval": 10,
+    "seed": 0,
+    "repr_steps": 200,
+    "repr_updates": 5,
+}
 
 
 class RecordingWriter(KVWriter):
@@ -165,8 +174,10 @@ def test_task_rep_options():
     ablation = MATTAR("PINPolicy", "mattar/Spread-2-v0", use_task_rep=False, **FAST)
     assert ablation.policy.z_dim == 0
     ablation.learn(100)
+    assert ablation.explainer is None
+    defaults = MATTAR("PINPolicy", "mattar/Spread-2-v0", n_envs=1, buffer_size=2)
     for attr, value in (("task_rep_dim", 32), ("repr_steps", 50_000), ("lambda1", 1.0), ("lambda2", 10.0), ("lambda_h", 0.1)):
-        assert getattr(ablation, attr) == value
+        assert getattr(defaults, attr) == value
 
 
 def test_setup_representation_hook_runs_once(monkeypatch):
