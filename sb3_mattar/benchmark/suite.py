@@ -268,7 +268,7 @@ def write_finetune_report(
         curves,
         target,
         os.path.join(out_dir, f"finetune_{task_label(target)}.png"),
-        title=f"fine-tuning on {task_label(target)}",
+        title=f"fine-tuning on {target.split('/')[-1]}",
     )
     data = {
         **_header(config, wall_time_s),
