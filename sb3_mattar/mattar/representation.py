@@ -18,9 +18,9 @@ from sb3_mattar.mattar.explainer import (
     RepresentationExplainer,
     TransitionData,
     collect_random_transitions,
-    infer_task_representation,
     train_explainer,
 )
+from sb3_mattar.mattar.explainer import infer_task_representation as infer_with_explainer
 from sb3_mattar.mattar.task_rep import TaskRepresentation
 
 # source samples kept to report the forward model's per-source error at transfer (Figure 3a)
@@ -183,7 +183,7 @@ class RepresentationMixin:
 
     def _infer(self, data: TransitionData, seed: int | None, n_updates: int | None, progress_bar: bool) -> TaskRepresentation:
         source_zs = {task_id: info.z for task_id, info in self.task_registry.items() if info.is_source}
-        return infer_task_representation(
+        return infer_with_explainer(
             self.explainer,
             data,
             source_zs,
@@ -225,3 +225,17 @@ def _subset(data: TransitionData, n: int, seed: int | None) -> TransitionData:
         fields[name] = value[idx] if is_rows else value
     return type(data)(**fields)
 
+
+
+def infer_task_representation(model: Any, env_or_data: Any, steps: int = 50_000, **kwargs: Any) -> TaskRepresentation:
+    """Infer a task's representation with a trained MATTAR model's frozen explainer.
+
+    The functional form of :meth:`sb3_mattar.MATTAR.infer_task_representation` (which see);
+    the task is not registered in the model (use ``model.adapt`` for that).
+
+    :param model: a MATTAR model whose phase 1 has run.
+    :param env_or_data: the task (env id, TeamEnv, PettingZoo env, VecEnv) or its transition data.
+    :param steps: random-policy env steps to collect when given an env.
+    :param kwargs: ``seed``, ``n_updates``, ``progress_bar``.
+    """
+    return model.infer_task_representation(env_or_data, steps=steps, **kwargs)
