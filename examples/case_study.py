@@ -1,0 +1,196 @@
+"""The paper's case study (Section 3): two-player Navigation, eight source goals, one unseen goal.
+
+    python examples/case_study.py --quick          # a few minutes on a laptop CPU
+    python examples/case_study.py                  # the fuller budget
+    python examples/case_study.py --ablations      # also train "w/o task rep." and "0 task rep."
+
+Trains one MATTAR team policy on the eight source goals (phase 1: the representation explainer
+on random-policy data; phase 2: the policy conditioned on each source's fixed z), infers the
+unseen goal's representation as a mixture of the sources' (``adapt``), transfers zero-shot, and
+writes three figures to ``--out``:
+
+- ``weights.png``: mu, the weight of each source task in the unseen task's representation;
+- ``source_errors.png``: the forward model's prediction error on each source task when driven
+  by the unseen task's z (the paper's Figure 3a): low where the tasks look alike;
+- ``trajectories.png``: the agents' paths on several sources and on the unseen goal (Figure 3b).
+
+A ``summary.json`` beside them holds every figure printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+import torch as th
+
+from sb3_mattar import MATTAR
+from sb3_mattar.common.team_env import TeamEnv
+from sb3_mattar.envs import make_parallel_env
+from sb3_mattar.envs.navigation import SOURCE_GOALS, UNSEEN_GOALS
+
+SOURCES = [f"mattar/Navigation-{k}-v0" for k in range(len(SOURCE_GOALS))]
+PROFILES = {
+    # policy steps, random-policy steps per source (phase 1), explainer updates, adapt steps
+    "quick": {"steps": 80_000, "repr_steps": 8_000, "repr_updates": 600, "adapt_steps": 8_000},
+    "full": {"steps": 300_000, "repr_steps": 20_000, "repr_updates": 1_500, "adapt_steps": 50_000},
+}
+# settings for a short run (the library defaults are the paper's 2M-step ones)
+TRAIN_KWARGS = {
+    "n_envs": 8,
+    "batch_size": 16,
+    "learning_rate": 1e-3,
+    "exploration_steps": 20_000,
+    "target_update_interval": 100,
+    "buffer_size": 2000,
+    # 0.01 keeps mu graded between the two nearest goals; 0.1 (the default) drives it to one source
+    "lambda_h": 0.01,
+}
+
+
+def rollout(model: MATTAR, task_id: str, goal: tuple[int, int], seed: int = 0) -> tuple[np.ndarray, bool]:
+    """One deterministic episode; returns the agents' positions ``[T+1, 2, 2]`` and whether it succeeded."""
+    penv = make_parallel_env("mattar/Navigation-v0", goal=goal)
+    env = TeamEnv(penv, task_id=task_id)
+    obs, _ = env.reset(seed=seed)
+    path, state, start, success = [penv.core.pos[0]], None, np.ones(1, bool), False
+    for _ in range(env.episode_limit):
+        action, state = model.predict(obs, state=state, episode_start=start, deterministic=True, task_id=task_id)
+        obs, _, terminated, truncated, info = env.step(action)
+        path.append(penv.core.pos[0])
+        start = np.zeros(1, bool)
+        if terminated or truncated:
+            success = bool(info.get("is_success", False))
+            break
+    return np.stack(path), success
+
+
+def train(method: str, profile: dict, seed: int, verbose: int) -> MATTAR:
+    kwargs = dict(TRAIN_KWARGS, repr_steps=profile["repr_steps"], repr_updates=profile["repr_updates"])
+    if method == "w/o task rep.":
+        kwargs["use_task_rep"] = False
+    elif method == "0 task rep.":
+        kwargs["task_rep"] = "zero"
+    model = MATTAR("PINPolicy", SOURCES, seed=seed, verbose=verbose, **kwargs)
+    model.learn(profile["steps"], progress_bar=verbose > 0)
+    return model
+
+
+def zero_shot(model: MATTAR, unseen: str, profile: dict, seed: int, n_episodes: int) -> tuple[dict, object]:
+    rep = None
+    if model.use_task_rep:
+        rep = model.adapt(unseen, steps=profile["adapt_steps"], seed=seed)
+    return model.evaluate(unseen, n_episodes=n_episodes, seed=seed + 1), rep
+
+
+def plot(out: str, rep, paths: dict, unseen_goal: tuple[int, int], grid: int = 15) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [s.split("/")[-1].replace("Navigation-", "task-").replace("-v0", "") for s in SOURCES]
+    colors = plt.cm.tab10(np.arange(len(SOURCES)))
+    for fname, values, title, ylabel in (
+        ("weights.png", [rep.weights[s] for s in SOURCES], "Task representation of the unseen goal", "weight mu"),
+        (
+            "source_errors.png",
+            [rep.source_errors[s] for s in SOURCES],
+            "Forward-model error on each source under the unseen goal's z",
+            "prediction error",
+        ),
+    ):
+        fig, ax = plt.subplots(figsize=(6, 3.2))
+        ax.bar(names, values, color=colors)
+        ax.set_title(title, fontsize=10)
+        ax.set_ylabel(ylabel)
+        ax.tick_params(axis="x", labelsize=8)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, fname), dpi=120)
+        plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    ax.set_xlim(-0.5, grid - 0.5)
+    ax.set_ylim(grid - 0.5, -0.5)
+    ax.set_xticks(range(grid))
+    ax.set_yticks(range(grid))
+    ax.tick_params(labelsize=6)
+    ax.grid(True, lw=0.3)
+    for k, goal in enumerate(SOURCE_GOALS):
+        ax.add_patch(plt.Circle((goal[1], goal[0]), 0.45, color=colors[k], alpha=0.5))
+        ax.annotate(names[k], (goal[1], goal[0]), fontsize=7, ha="center", va="center")
+    ax.add_patch(plt.Circle((unseen_goal[1], unseen_goal[0]), 0.45, color="red", alpha=0.6))
+    for label, (path, k) in paths.items():
+        style = {"color": "red", "ls": "--", "lw": 2} if k is None else {"color": colors[k], "lw": 1.2}
+        for agent in range(path.shape[1]):
+            jitter = 0.12 * (agent - 0.5)
+            ax.plot(path[:, agent, 1] + jitter, path[:, agent, 0] + jitter, **style, label=label if agent == 0 else None)
+    ax.legend(fontsize=6, loc="lower right")
+    ax.set_title("Trajectories: sources (solid) and the unseen goal (red, dashed)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "trajectories.png"), dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="the small budget (a few minutes)")
+    parser.add_argument("--unseen", type=int, default=3, help="unseen goal k, between source goals k and k+1")
+    parser.add_argument("--ablations", action="store_true", help="also train and transfer the two ablations")
+    parser.add_argument("--episodes", type=int, default=32, help="evaluation episodes per task")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on small CPUs)")
+    parser.add_argument("--out", default="case_study_out")
+    parser.add_argument("--verbose", type=int, default=0)
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+    os.makedirs(args.out, exist_ok=True)
+    profile = PROFILES["quick" if args.quick else "full"]
+    unseen = f"mattar/Navigation-unseen-{args.unseen}-v0"
+    print(f"Training MATTAR on {len(SOURCES)} Navigation goals ({profile['steps']} steps), unseen: {unseen}")
+
+    start = time.time()
+    model = train("MATTAR", profile, args.seed, args.verbose)
+    sources_eval = {s: model.evaluate(s, n_episodes=args.episodes, seed=args.seed + 1)["success_rate"] for s in SOURCES}
+    result, rep = zero_shot(model, unseen, profile, args.seed, args.episodes)
+    summary = {
+        "profile": profile,
+        "train_kwargs": TRAIN_KWARGS,
+        "unseen": unseen,
+        "unseen_goal": UNSEEN_GOALS[args.unseen],
+        "nearest_sources": [SOURCES[args.unseen], SOURCES[(args.unseen + 1) % len(SOURCES)]],
+        "weights": rep.weights,
+        "source_errors": rep.source_errors,
+        "source_success": sources_eval,
+        "zero_shot": {"MATTAR": result["success_rate"]},
+        "seconds": {"MATTAR": round(time.time() - start, 1)},
+    }
+    print("Source success:", ", ".join(f"{s.split('/')[-1]} {v:.2f}" for s, v in sources_eval.items()))
+    print("mu:", ", ".join(f"{s.split('/')[-1]} {w:.2f}" for s, w in rep.top(len(rep.weights))))
+    print(f"nearest goals: {summary['nearest_sources']}")
+    print(f"MATTAR zero-shot success on {unseen}: {result['success_rate']:.2f}")
+
+    paths = {}
+    for k in sorted({0, 2, 4, 6, args.unseen, (args.unseen + 1) % len(SOURCES)}):
+        paths[SOURCES[k].split("/")[-1]] = (rollout(model, SOURCES[k], SOURCE_GOALS[k], seed=args.seed)[0], k)
+    paths[f"unseen-{args.unseen}"] = (rollout(model, unseen, UNSEEN_GOALS[args.unseen], seed=args.seed)[0], None)
+    plot(args.out, rep, paths, UNSEEN_GOALS[args.unseen])
+
+    if args.ablations:
+        for method in ("w/o task rep.", "0 task rep."):
+            t0 = time.time()
+            ablation = train(method, profile, args.seed, args.verbose)
+            summary["zero_shot"][method] = zero_shot(ablation, unseen, profile, args.seed, args.episodes)[0]["success_rate"]
+            summary["seconds"][method] = round(time.time() - t0, 1)
+            print(f"{method} zero-shot success on {unseen}: {summary['zero_shot'][method]:.2f}")
+
+    with open(os.path.join(args.out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2, default=float)
+    print(f"Figures and summary.json in {args.out}/ ({time.time() - start:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
