@@ -309,6 +309,22 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
             mu = result["figures"]["task_reps"][config["unseen"][0]]["weights"]
             assert set(mu) == set(config["sources"]) and sum(mu.values()) == pytest.approx(1.0, abs=1e-4)
 
+    # the fine-tuning comparison, from the trained MATTAR model of the transfer benchmark
+    ft_out = str(tmp_path / "finetune")
+    assert main(["finetune", "--profile", "tiny", "--init-from", out, "--out", ft_out, "--no-progress"]) == 0
+    with open(os.path.join(ft_out, "finetune_results.json")) as f:
+        data = json.load(f)
+    assert set(data["summary"]) == {"finetune", "scratch_no_rep", "scratch_rep"}
+    runs = {r["spec"]["method"]: r for r in data["runs"]}
+    assert runs["finetune"]["spec"]["init_from"] == os.path.join(out, "runs", "mattar_seed0")
+    # learning from scratch with z is fed the very z that fine-tuning inferred
+    assert runs["scratch_rep"]["spec"]["model_kwargs"]["task_z"] == runs["finetune"]["figures"]["task_rep"]["z"]
+    for run in runs.values():
+        curve = run["figures"]["curve"]
+        assert curve["steps"][0] == 0 and curve["steps"][-1] >= config["finetune_steps"]
+        assert all(0.0 <= x <= 1.0 for x in curve["success"][config["unseen"][0]])
+    assert os.path.getsize(os.path.join(ft_out, "finetune_3.png")) > 1000
+
 
 def test_navigation_case_study_section(tmp_path):
     out = str(tmp_path / "nav")
