@@ -288,14 +288,14 @@ def test_short_learning_run_on_3m_beats_random():
         env_id,
         n_envs=8,
         use_task_rep=False,
-        exploration_steps=1500,
+        exploration_steps=2000,
         gradient_steps=1.0,
         batch_size=16,
         target_update_interval=50,
         buffer_size=500,
         seed=0,
     )
-    model.learn(2500)
+    model.learn(4000)  # ~1 min on one core; won 25-66% of 32 games on seeds 0-4 (2500 steps: 0% on seed 1)
     learned = model.evaluate(env_id, n_episodes=32, seed=1)
     random = random_policy_result(env_id, n_episodes=32, seed=1)
     assert learned["success_rate"] > random["success_rate"], (learned, random)
