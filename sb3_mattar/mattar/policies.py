@@ -86,6 +86,15 @@ def _present(tokens: th.Tensor) -> th.Tensor:
     return tokens.abs().sum(-1) > 0
 
 
+def _softmax(x: th.Tensor) -> th.Tensor:
+    """Softmax over the last axis, written out: ``th.softmax`` over a handful of entities is ~4x slower on CPU.
+
+    The max is a constant shift (it cancels in the ratio), so it needs no gradient.
+    """
+    e = (x - x.detach().amax(-1, keepdim=True)).exp()
+    return e / e.sum(-1, keepdim=True)
+
+
 def _matmul(a: th.Tensor, b: th.Tensor) -> th.Tensor:
     """``a @ b`` for ``a [..., Q, K]``, ``b [..., K, N]``; one query row as a broadcast product (faster than tiny bmm)."""
     if a.shape[-2] == 1:
@@ -135,7 +144,7 @@ class EntityAttention(nn.Module):
         """Attention weights ``[..., Q, N]`` over the concatenated tokens (zero for absent ones)."""
         scores = th.cat([self.scores(query, tokens[g.name], g.name) for g in groups], dim=-1)
         present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1).unsqueeze(-2)
-        return th.softmax(scores.masked_fill(~present, _MASKED), dim=-1) * present
+        return _softmax(scores.masked_fill(~present, _MASKED)) * present
 
     def pool_weights(self, weights: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
         out, start = None, 0
@@ -168,7 +177,7 @@ class AgentNetwork(nn.Module):
             # the own embedding is the query; W_q folds into the per-type key maps
             self.attention = EntityAttention(layout.obs_groups, embed_dim, embed_dim)
         self.gru_in = CondLinear([embed_dim, embed_dim, z_dim], hidden_dim)
-        self.gru = nn.GRU(hidden_dim, hidden_dim, batch_first=True)
+        self.gru = nn.GRU(hidden_dim, hidden_dim)
         self.basic_head = CondMLP([hidden_dim, z_dim], hidden_dim, layout.n_basic_actions)
         self.target_group = layout.target_group
         if self.target_group is not None:
@@ -200,10 +209,11 @@ class AgentNetwork(nn.Module):
             h = th.zeros_like(e_own)
         z_seq = z[:, None, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T and agents
         x = th.relu(self.gru_in(e_own, h, z_seq))
-        # one nn.GRU call over the whole sequence: [B, T, n, H] -> [B * n, T, H]
-        x = x.transpose(1, 2).reshape(b * n, t, self.hidden_dim)
+        # one nn.GRU call over the whole sequence, time-major (nn.GRU's own layout: no transposes inside):
+        # [B, T, n, H] -> [T, B * n, H]; the output goes back as a view [B, T, n, H]
+        x = x.transpose(0, 1).reshape(t, b * n, self.hidden_dim)
         out, hidden = self.gru(x, hidden)
-        g = out.reshape(b, n, t, self.hidden_dim).transpose(1, 2)
+        g = out.view(t, b, n, self.hidden_dim).transpose(0, 1)
         q = self.basic_head(g, z_seq)
         if self.target_group is not None and layout.n_targets > 0:
             e_tgt = self.target_embed(groups[self.target_group])
@@ -343,7 +353,23 @@ class PINPolicy(BasePolicy):
         self.mixer_target = copy.deepcopy(self.mixer)
         for module in (self.agent_net_target, self.mixer_target):
             module.requires_grad_(False)
-        self.optimizer = self.optimizer_class(self.online_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.optimizer = self.optimizer_class(self.online_parameters(), lr=lr_schedule(1), **self._fast_optimizer_kwargs())
+
+    def _fast_optimizer_kwargs(self) -> dict[str, Any]:
+        """The optimizer arguments plus a multi-tensor implementation where torch has one for CPU and GPU.
+
+        The per-parameter loop of Adam / RMSprop costs several ms per update on CPU (~50 small
+        tensors); fused Adam and foreach RMSprop do the same maths in a few kernels. Not saved:
+        ``optimizer_kwargs`` stays what the user gave, and a user's ``fused``/``foreach`` wins.
+        """
+        kwargs = dict(self.optimizer_kwargs)
+        if "fused" in kwargs or "foreach" in kwargs:
+            return kwargs
+        if self.optimizer_class in (th.optim.Adam, th.optim.AdamW):
+            kwargs["fused"] = True
+        elif self.optimizer_class is th.optim.RMSprop:
+            kwargs["foreach"] = True
+        return kwargs
 
     def online_parameters(self) -> list[nn.Parameter]:
         return [*self.agent_net.parameters(), *self.mixer.parameters()]
