@@ -176,13 +176,21 @@ PROFILES: dict[str, Profile] = {
             curve_every=20_000,
             curve_episodes=8,
             finetune_steps=50_000,
-            # One update per episode costs ~0.3 s on this CPU with 8 episodes per source task
-            # (1.2 s with the paper's 32): 8 per task is still 32 episodes per update over 4 sources.
-            model_kwargs={"batch_size": 8, "repr_steps": 5_000, "exploration_steps": 20_000},
+            # Measured on this 2-core CPU (shared, load ~8): one policy update with 32 episodes per source
+            # task costs ~1.2 s, with 8 per task ~0.3 s (still 32 episodes per update over 4 sources); one
+            # explainer update with 256 transitions per source ~0.76 s, with 64 ~0.23 s.
+            model_kwargs={
+                "batch_size": 8,
+                "exploration_steps": 20_000,
+                "repr_steps": 5_000,
+                "repr_updates": 300,
+                "repr_batch_size": 64,
+            },
             note=(
-                "quick: 2 seeds, 100k training steps, 5k adaptation steps, batch 8 episodes per task, 5k phase-1 "
-                "samples per source (the paper: 5 seeds, 2M, 50k, 32, 50k); fits one family in about 40 min "
-                "on a 2-core CPU with --n-jobs 2. Not the paper's budget."
+                "quick: 2 seeds, 100k training steps, 5k adaptation steps, batches of 8 episodes per task, "
+                "phase 1 on 5k samples per source with 300 explainer updates of 64 (the paper: 5 seeds, 2M steps, "
+                "50k adaptation steps, 32 episodes, 50k samples); sized for one family in about 40 min on an idle "
+                "2-core CPU with --n-jobs 2. Not the paper's budget."
             ),
         ),
         Profile(
