@@ -126,4 +126,3 @@ __all__ = [
     "make_parallel_env",
     "make_team_env",
 ]
-from sb3_mattar.envs.smax import register_smax_envs; register_smax_envs()  # noqa: E402, E702, I001  (SMAX ids, no JAX import)
