@@ -339,3 +339,13 @@ def test_navigation_case_study_section(tmp_path):
         mu = json.load(f)["summary"]["mattar"]["weights"]["mattar/Navigation-unseen-3-v0"]
     top = max(mu, key=lambda s: mu[s]["mean"])
     assert f"largest mu on {task_label(top)} ({mu[top]['mean']:.2f})" in case
+
+
+def test_cli_bad_input_is_a_message(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["report", "--out", str(tmp_path / "nothing")])
+    assert exit_info.value.code == 2
+    assert "is not a benchmark output folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["transfer", "--sources", "2", "3", "--unseen", "3", "--out", str(tmp_path / "x")])
+    assert "both source and unseen" in capsys.readouterr().err

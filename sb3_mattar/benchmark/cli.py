@@ -79,9 +79,18 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line ``argv`` (default: ``sys.argv[1:]``); returns the exit status."""
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    try:
+        return _run(args)
+    except (FileNotFoundError, ValueError) as error:  # bad input: a message, not a traceback
+        parser.exit(2, f"{parser.prog} {args.command}: error: {error}\n")
+
+
+def _run(args: argparse.Namespace) -> int:
     from sb3_mattar.benchmark.suite import finetune_benchmark, rebuild_report, resolve_config, transfer_benchmark
 
-    args = make_parser().parse_args(argv)
     if args.command == "report":
         rebuild_report(args.out)
         print(f"report rebuilt in {args.out}")
