@@ -5,6 +5,13 @@ One gradient step on a batch of 32 episodes per collected episode (``gradient_st
 
     python benchmarks/train_throughput.py                # both tasks, 1 and 2 torch threads
     python benchmarks/train_throughput.py --steps 20000 --threads 1
+    python benchmarks/train_throughput.py --threads 1 --compare-with /tmp/base --rounds 3
+
+``--compare-with DIR`` runs the same measurement on another copy of the package (``DIR`` holds its
+``sb3_mattar/``, e.g. ``git archive HEAD~3 sb3_mattar | tar -x -C DIR``) in subprocesses that
+alternate with this one, so a loaded machine slows both alike; the JSON then holds both figures
+and their ratios. Phase 1 (representation learning) runs with a small budget during the warm-up:
+it is not what this benchmark times.
 
 Prints the figures and writes ``benchmarks/results/train_throughput.json``.
 """
@@ -15,6 +22,8 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
 import time
 
 import torch as th
@@ -26,7 +35,9 @@ TASKS = ("mattar/MPESpread-3-v0", "mattar/Spread-4-v0")
 
 def measure(task: str, threads: int, steps: int, n_envs: int, n_updates: int, seed: int = 0) -> dict:
     th.set_num_threads(threads)
-    model = MATTAR("PINPolicy", task, n_envs=n_envs, batch_size=32, gradient_steps=1.0, seed=seed)
+    model = MATTAR(
+        "PINPolicy", task, n_envs=n_envs, batch_size=32, gradient_steps=1.0, seed=seed, repr_steps=1000, repr_updates=20
+    )
     # warm up: fill the buffer past one batch (training starts at 32 episodes), then time
     limit = model.get_task(task).episode_limit
     model.learn(40 * limit, reset_num_timesteps=True)
@@ -55,6 +66,28 @@ def measure(task: str, threads: int, steps: int, n_envs: int, n_updates: int, se
     }
 
 
+def measure_elsewhere(package_dir: str, task: str, threads: int, args: argparse.Namespace) -> dict:
+    """``measure`` in a subprocess that imports ``sb3_mattar`` from ``package_dir``."""
+    code = (
+        "import json, sys; sys.path.insert(0, sys.argv[1]); sys.path.insert(1, sys.argv[2]); "
+        "import train_throughput as tt; "
+        "print(json.dumps(tt.measure(sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6]), int(sys.argv[7]))))"
+    )
+    here = os.path.dirname(os.path.abspath(__file__))
+    argv = [package_dir, here, task, str(threads), str(args.steps), str(args.n_envs), str(args.updates)]
+    out = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _print(label: str, r: dict) -> None:
+    print(
+        f"{label:9s} {r['task']:24s} threads={r['torch_threads']} n_envs={r['n_envs']}: "
+        f"{r['env_steps_per_s']:8.1f} env-steps/s in learn(), {r['ms_per_update']:6.2f} ms/update, "
+        f"{r['updates_per_episode']} updates/episode",
+        flush=True,
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=list(TASKS))
@@ -62,19 +95,35 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10_000, help="env steps timed inside learn()")
     parser.add_argument("--n-envs", type=int, default=8)
     parser.add_argument("--updates", type=int, default=50, help="updates timed alone for ms per update")
+    parser.add_argument("--compare-with", default=None, help="folder holding another copy of sb3_mattar/ (the baseline)")
+    parser.add_argument("--rounds", type=int, default=1, help="alternating rounds with --compare-with")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "train_throughput.json"))
     args = parser.parse_args()
 
-    results = []
+    results, comparisons = [], []
     for task in args.tasks:
         for threads in args.threads:
-            r = measure(task, threads, args.steps, args.n_envs, args.updates)
-            results.append(r)
-            print(
-                f"{task:24s} threads={threads} n_envs={r['n_envs']}: {r['env_steps_per_s']:8.1f} env-steps/s in learn(), "
-                f"{r['ms_per_update']:6.2f} ms/update, {r['updates_per_episode']} updates/episode",
-                flush=True,
-            )
+            for _ in range(args.rounds if args.compare_with else 1):
+                if args.compare_with:
+                    base = measure_elsewhere(args.compare_with, task, threads, args)
+                    _print("baseline", base)
+                r = measure(task, threads, args.steps, args.n_envs, args.updates)
+                results.append(r)
+                _print("this", r)
+                if args.compare_with:
+                    comparisons.append(
+                        {
+                            "task": task,
+                            "torch_threads": threads,
+                            "baseline": base,
+                            "this": r,
+                            "speedup_env_steps_per_s": round(r["env_steps_per_s"] / base["env_steps_per_s"], 3),
+                            "speedup_update": round(base["ms_per_update"] / r["ms_per_update"], 3),
+                            "load_avg": os.getloadavg() if hasattr(os, "getloadavg") else None,
+                        }
+                    )
+                    c = comparisons[-1]
+                    print(f"          speedup: {c['speedup_env_steps_per_s']}x env-steps/s, {c['speedup_update']}x per update")
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     payload = {
         "benchmark": "train_throughput",
@@ -83,6 +132,9 @@ def main() -> None:
         "settings": {"batch_size": 32, "gradient_steps_per_episode": 1.0, "agent": "GRU 64", "steps": args.steps},
         "results": results,
     }
+    if comparisons:
+        payload["baseline"] = args.compare_with
+        payload["comparisons"] = comparisons
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(payload, f, indent=2)
