@@ -95,6 +95,16 @@ def _softmax(x: th.Tensor) -> th.Tensor:
     return e / e.sum(-1, keepdim=True)
 
 
+def _contiguous_split(parts: tuple) -> tuple:
+    """Make the slices of ``layout.split_obs`` / ``split_state`` contiguous (tensors and dicts of tensors).
+
+    ``nn.Linear`` on a strided slice ``[B, T, N, w]`` cannot fold the leading axes into one matrix
+    product and falls back to a batched product with the weight expanded per row: several times slower
+    than copying the (small) token arrays once. The same holds for an expanded z (stride 0).
+    """
+    return tuple({k: v.contiguous() for k, v in p.items()} if isinstance(p, dict) else p.contiguous() for p in parts)
+
+
 def _matmul(a: th.Tensor, b: th.Tensor) -> th.Tensor:
     """``a @ b`` for ``a [..., Q, K]``, ``b [..., K, N]``; one query row as a broadcast product (faster than tiny bmm)."""
     if a.shape[-2] == 1:
@@ -201,7 +211,8 @@ class AgentNetwork(nn.Module):
         :return: ``(q [B, T, n_agents, n_actions], hidden [1, B * n_agents, hidden_dim])``
         """
         b, t, n, _ = obs.shape
-        own, groups, glob = layout.split_obs(obs)
+        own, groups, glob = _contiguous_split(layout.split_obs(obs))
+        z = z.contiguous() if z is not None else None
         e_own = self.own(th.cat([own, glob], dim=-1) if layout.obs_global else own)
         if self.has_entities:
             h = self.attention(e_own.unsqueeze(-2), groups, layout.obs_groups).squeeze(-2)
@@ -258,6 +269,7 @@ class AttentionMixer(nn.Module):
     def forward(self, agent_qs: th.Tensor, state: th.Tensor, layout: EntityLayout, z: th.Tensor | None) -> th.Tensor:
         """Mix ``agent_qs [B, T, n]`` given ``state [B, T, S]`` into ``Q_tot [B, T]``."""
         b, t, n = agent_qs.shape
+        z = z.contiguous() if z is not None else None
         z_seq = z[:, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T
         if self.flat:
             cond = state
@@ -273,7 +285,7 @@ class AttentionMixer(nn.Module):
     def _state_embedding(self, state: th.Tensor, layout: EntityLayout) -> tuple[th.Tensor, th.Tensor]:
         """``(h_state [B, T, d], agent state token embeddings [B, T, n, d])``."""
         groups = _state_tokens(layout)
-        tokens, glob = layout.split_state(state)
+        tokens, glob = _contiguous_split(layout.split_state(state))
         if layout.state_global:
             tokens = {**tokens, _GLOBAL: glob.unsqueeze(-2)}
         queries = th.cat([self.query[_key(g.name)](tokens[g.name]) for g in groups], dim=-2)
