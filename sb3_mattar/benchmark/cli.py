@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 from collections.abc import Sequence
 
@@ -81,7 +82,9 @@ def make_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line ``argv`` (default: ``sys.argv[1:]``); returns the exit status."""
     parser = make_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    args.command_line = shlex.join(["python", "-m", "sb3_mattar.benchmark", *argv])
     try:
         return _run(args)
     except (FileNotFoundError, ValueError) as error:  # bad input: a message, not a traceback
@@ -105,6 +108,7 @@ def _run(args: argparse.Namespace) -> int:
         "eval_episodes": args.eval_episodes,
         "curve_every": args.curve_every,
         "model_kwargs": args.model_kwargs,
+        "command": args.command_line,
     }
     run = {"n_jobs": args.n_jobs, "backend": args.backend, "ray_address": args.ray_address, "force": args.force}
     run["progress"] = not args.no_progress

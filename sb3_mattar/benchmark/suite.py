@@ -85,7 +85,7 @@ def resolve_config(
         "finetune_steps": prof.finetune_steps if finetune_steps is None else finetune_steps,
         "methods": methods,
         "model_kwargs": {**prof.model_kwargs, **(model_kwargs or {})},
-        "command": command or shlex.join([os.path.basename(sys.executable), "-m", "sb3_mattar.benchmark", *sys.argv[1:]]),
+        "command": command or shlex.join(["python", "-m", "sb3_mattar.benchmark", *sys.argv[1:]]),
     }
     for key in ("seeds", "timesteps", "adapt_steps", "eval_episodes", "curve_every", "finetune_steps"):
         if not isinstance(config[key], int) or config[key] < 0:
