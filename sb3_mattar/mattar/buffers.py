@@ -199,3 +199,23 @@ class EpisodeBuffer:
             terminated=cut("terminated", t_max, th.float32),
             filled=th.from_numpy(filled[:, :t_max]).to(th.float32),
         )
+
+
+def concat_batches(batches: list[EpisodeBatch]) -> EpisodeBatch:
+    """Stack batches of tasks with one layout along the batch axis, zero-padding time to the longest.
+
+    Padding is unfilled (``filled = 0``), so it adds nothing to a masked loss.
+    """
+    if len(batches) == 1:
+        return batches[0]
+    t_max = max(b.filled.shape[1] for b in batches)
+
+    def pad(x: th.Tensor, length: int) -> th.Tensor:
+        if x.shape[1] == length:
+            return x
+        return th.cat([x, x.new_zeros((x.shape[0], length - x.shape[1], *x.shape[2:]))], dim=1)
+
+    lengths = {"obs": t_max + 1, "state": t_max + 1, "avail": t_max + 1}
+    return EpisodeBatch(
+        *(th.cat([pad(getattr(b, f), lengths.get(f, t_max)) for b in batches]) for f in EpisodeBatch._fields)
+    )

@@ -24,7 +24,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout, LayoutError
 from sb3_mattar.common.utils import make_task_vec_env, task_episode_limit, task_id_of, task_layout
-from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer
+from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches
 from sb3_mattar.mattar.policies import _MASKED, PINPolicy
 from sb3_mattar.mattar.representation import RepresentationMixin
 from sb3_mattar.mattar.task_rep import orthonormal_representations
@@ -548,19 +548,25 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             self.policy.update_target()
 
     def train(self, gradient_steps: int, batch_size: int | None = None) -> None:
-        """``gradient_steps`` updates; each sums the TD losses of a batch from every source buffer."""
+        """``gradient_steps`` updates; each sums the TD losses of a batch from every source buffer.
+
+        Tasks that share an entity layout (e.g. the eight Navigation goals) go through the networks
+        as one batch, each sample with its own task's z: the same loss, far fewer small ops.
+        """
         batch_size = batch_size or self.batch_size
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         runners = [r for r in self._runners.values() if r.buffer.can_sample(batch_size)]
+        groups = _group_by_layout(runners)
+        z_groups = [self._group_z(group, batch_size) for group in groups]
         params = self.policy.online_parameters()
         losses, q_taken = [], []
         for _ in range(gradient_steps):
             loss = th.zeros((), device=self.device)
-            for runner in runners:
-                batch = runner.buffer.sample(batch_size, self._rng)
-                task_loss, q_mean = self._td_loss(batch, runner.info)
-                loss = loss + task_loss
+            for group, z in zip(groups, z_groups, strict=True):
+                batch = concat_batches([runner.buffer.sample(batch_size, self._rng) for runner in group])
+                group_loss, q_mean = self._td_loss(batch, group[0].info.layout, z, n_tasks=len(group))
+                loss = loss + group_loss
                 q_taken.append(q_mean)
             self.policy.optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -573,12 +579,22 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         self.logger.record("train/loss", th.stack(losses).mean().item())
         self.logger.record("train/q_taken_mean", th.stack(q_taken).mean().item())
 
-    def _td_loss(self, batch: EpisodeBatch, info: TaskInfo) -> tuple[th.Tensor, th.Tensor]:
-        """Masked double-Q TD loss of a batch of episodes of one task, and the mean chosen Q_tot."""
-        policy, layout = self.policy, info.layout
+    def _group_z(self, group: list[TaskRunner], batch_size: int) -> th.Tensor | None:
+        """Per-sample z ``[len(group) * batch_size, m]`` for a batch that stacks the group's tasks in order."""
+        if not self.use_task_rep:
+            return None
+        zs = np.stack([self.task_z(runner.info.task_id) for runner in group]).astype(np.float32)
+        return th.as_tensor(np.repeat(zs, batch_size, axis=0), device=self.device)
+
+    def _td_loss(
+        self, batch: EpisodeBatch, layout: EntityLayout, z: th.Tensor | None, n_tasks: int = 1
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Masked double-Q TD loss of a batch of episodes (``n_tasks`` tasks of one layout, stacked in
+        equal parts), summed over the tasks, each task's loss averaged over its own filled steps; and
+        the mean chosen Q_tot."""
+        policy = self.policy
         obs, state, avail = (x.to(self.device) for x in (batch.obs, batch.state, batch.avail))
         actions, reward, terminated, filled = (x.to(self.device) for x in batch[3:])
-        z = self._z_tensor(info.z, obs.shape[0])
         q, _ = policy.agent_net(obs, layout, z)  # [B, T+1, n, A], online over the whole sequence
         q_taken = q[:, :-1].gather(-1, actions.unsqueeze(-1)).squeeze(-1)
         q_tot = policy.mixer(q_taken, state[:, :-1], layout, z)
@@ -590,9 +606,9 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             target_tot = policy.mixer_target(q_next, state[:, 1:], layout, z)
             targets = reward + self.gamma * (1.0 - terminated) * target_tot
         td = (q_tot - targets) * filled
-        n_filled = filled.sum()
-        loss = (td**2).sum() / n_filled
-        return loss, ((q_tot.detach() * filled).sum() / n_filled)
+        n_filled = filled.reshape(n_tasks, -1).sum(1)
+        loss = ((td**2).reshape(n_tasks, -1).sum(1) / n_filled).sum()
+        return loss, (q_tot.detach() * filled).sum() / n_filled.sum()
 
     # -- logging -------------------------------------------------------------------------------
     def dump_logs(self) -> None:
@@ -895,3 +911,11 @@ def _with_terminal_obs(
             for key in out:
                 out[key][i] = terminal[key]
     return out
+
+
+def _group_by_layout(runners: list[TaskRunner]) -> list[list[TaskRunner]]:
+    """Runners grouped by entity layout, in order of first appearance."""
+    groups: dict[EntityLayout, list[TaskRunner]] = {}
+    for runner in runners:
+        groups.setdefault(runner.info.layout, []).append(runner)
+    return list(groups.values())

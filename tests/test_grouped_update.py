@@ -1,0 +1,37 @@
+"""Tasks that share a layout are updated as one stacked batch: the loss must equal the sum of per-task losses."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch as th
+
+from sb3_mattar import MATTAR
+from sb3_mattar.mattar.buffers import concat_batches
+
+
+def test_stacked_loss_equals_sum_of_task_losses():
+    sources = ["mattar/Navigation-0-v0", "mattar/Navigation-3-v0", "mattar/Navigation-5-v0"]
+    model = MATTAR(
+        "PINPolicy", sources, n_envs=4, batch_size=4, buffer_size=40, use_task_rep=True, repr_steps=200, repr_updates=2, seed=0
+    )
+    # fill the buffers with epsilon-greedy episodes, without updates
+    model.gradient_steps = 0.0
+    model.learn(600)
+    runners = list(model._runners.values())
+    assert all(r.buffer.can_sample(4) for r in runners)
+    rng = np.random.default_rng(1)
+    batches = [r.buffer.sample(4, rng) for r in runners]
+    # a shorter batch (as when a task's sampled episodes all ended early): time is padded with unfilled steps
+    short = batches[1]
+    cut = short.filled.shape[1] - 7
+    # obs, state, avail have T+1 steps
+    batches[1] = type(short)(*(x[:, : cut + 1] if k < 3 else x[:, :cut] for k, x in enumerate(short)))
+    assert batches[1].obs.shape[1] == cut + 1 and batches[1].filled.shape[1] == cut
+    layout = runners[0].info.layout
+    with th.no_grad():
+        separate = sum(model._td_loss(b, layout, model._group_z([r], 4))[0] for b, r in zip(batches, runners, strict=True))
+        stacked, _ = model._td_loss(concat_batches(batches), layout, model._group_z(runners, 4), n_tasks=len(runners))
+    assert th.allclose(stacked, separate, rtol=1e-5, atol=1e-6), (stacked, separate)
+    # and z really differs per task inside the stacked batch
+    z = model._group_z(runners, 4)
+    assert not th.equal(z[0], z[4])
