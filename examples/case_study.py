@@ -35,13 +35,15 @@ from sb3_mattar.envs.navigation import SOURCE_GOALS, UNSEEN_GOALS
 SOURCES = [f"mattar/Navigation-{k}-v0" for k in range(len(SOURCE_GOALS))]
 PROFILES = {
     # policy steps, random-policy steps per source (phase 1), explainer updates, adapt steps
-    "quick": {"steps": 80_000, "repr_steps": 8_000, "repr_updates": 600, "adapt_steps": 8_000},
+    "quick": {"steps": 60_000, "repr_steps": 8_000, "repr_updates": 400, "adapt_steps": 8_000},
     "full": {"steps": 300_000, "repr_steps": 20_000, "repr_updates": 1_500, "adapt_steps": 50_000},
 }
 # settings for a short run (the library defaults are the paper's 2M-step ones)
 TRAIN_KWARGS = {
     "n_envs": 8,
-    "batch_size": 16,
+    # 8 episodes from each of the 8 sources per update, one update per two collected episodes
+    "batch_size": 8,
+    "gradient_steps": 0.5,
     "learning_rate": 1e-3,
     "exploration_steps": 20_000,
     "target_update_interval": 100,

@@ -58,6 +58,14 @@ def test_train_enjoy_adapt(tmp_path):
     assert (run / "mattar-Spread-2-v0" / "config.yml").is_file()
     evaluations = np.load(run / "evaluations.npz")
     assert evaluations["timesteps"].size >= 1 and "successes" in evaluations.files
+    # rl-zoo's own plotting script aggregates the success rate from evaluations.npz
+    plots = subprocess.run(
+        [sys.executable, "-m", "rl_zoo3.cli", "all_plots", "-a", "mattar", "-e", "mattar-Spread-2-v0", "-f", "logs/",
+         "-k", "successes", "--no-display", "-o", "success_table"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert plots.returncode == 0 and "mattar-Spread-2-v0" in plots.stdout, plots.stdout + plots.stderr
+    assert (tmp_path / "success_table.pkl").is_file()
     model = MATTAR.load(model_path)
     assert model.source_task_ids == ["mattar/Spread-2-v0", "mattar/Spread-3-v0"]
     # loading for enjoy must not allocate the training buffers
