@@ -114,7 +114,7 @@ def plot(out: str, rep, paths: dict, unseen_goal: tuple[int, int], grid: int = 1
         fig.savefig(os.path.join(out, fname), dpi=120)
         plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    fig, ax = plt.subplots(figsize=(7, 5.5))
     ax.set_xlim(-0.5, grid - 0.5)
     ax.set_ylim(grid - 0.5, -0.5)
     ax.set_xticks(range(grid))
@@ -130,7 +130,7 @@ def plot(out: str, rep, paths: dict, unseen_goal: tuple[int, int], grid: int = 1
         for agent in range(path.shape[1]):
             jitter = 0.12 * (agent - 0.5)
             ax.plot(path[:, agent, 1] + jitter, path[:, agent, 0] + jitter, **style, label=label if agent == 0 else None)
-    ax.legend(fontsize=6, loc="lower right")
+    ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title("Trajectories: sources (solid) and the unseen goal (red, dashed)", fontsize=9)
     fig.tight_layout()
     fig.savefig(os.path.join(out, "trajectories.png"), dpi=120)
