@@ -12,6 +12,8 @@ import dataclasses
 import re
 from typing import Any
 
+from sb3_mattar.envs.smax import SMAX_MARINE_SOURCES, SMAX_MARINE_UNSEEN, SMAX_SZ_SOURCES, SMAX_SZ_UNSEEN
+
 # ---------------------------------------------------------------------------------------------
 # Methods: MATTAR and the paper's two ablations (Section 4.1)
 # ---------------------------------------------------------------------------------------------
@@ -84,6 +86,9 @@ FAMILIES: dict[str, Family] = {
         # The case study: eight source goals; unseen goal "unseen-3" lies between source goals 3
         # (nearest) and 4 (second nearest), as the paper's unseen goal lies near its task-4 and task-3.
         Family("navigation", "mattar/Navigation-{}-v0", tuple(str(k) for k in range(8)), ("unseen-3",)),
+        # the paper's SMAC series on JaxMARL's SMAX (Tables 3 and 1; the smax extra)
+        Family("smax-marines", "mattar/SMAX-{}-v0", SMAX_MARINE_SOURCES, SMAX_MARINE_UNSEEN),
+        Family("smax-sz", "mattar/SMAX-{}-v0", SMAX_SZ_SOURCES, SMAX_SZ_UNSEEN),
     )
 }
 
