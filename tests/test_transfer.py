@@ -158,3 +158,13 @@ def test_zero_task_rep_feeds_zero_to_adapted_tasks():
     rep = model.adapt("mattar/Navigation-unseen-0-v0", steps=300, n_updates=5)
     assert np.abs(rep.z).sum() > 0
     assert not model.task_z("mattar/Navigation-unseen-0-v0").any()
+
+
+def test_without_task_rep_any_task_evaluates_unregistered():
+    model = MATTAR("PINPolicy", SOURCES, use_task_rep=False, **SMALL)
+    model.learn(100)
+    result = model.evaluate("mattar/Navigation-unseen-2-v0", n_episodes=2)
+    assert result["n_episodes"] == 2 and "mattar/Navigation-unseen-2-v0" not in model.task_ids
+    with_rep = MATTAR("PINPolicy", SOURCES, **{**SMALL, "repr_steps": 200, "repr_updates": 2})
+    with pytest.raises(KeyError, match="unknown task"):
+        with_rep.evaluate("mattar/Navigation-unseen-2-v0", n_episodes=2)

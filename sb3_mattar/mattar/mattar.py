@@ -760,6 +760,9 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         vec_env = self._make_vec_env(env, n_envs=n_envs or min(n_episodes, 8), seed=seed)
         try:
             task_id = task_id or task_id_of(env, vec_env, default="")
+            if z is None and not self.use_task_rep and task_id not in self.task_registry:
+                # without task representations any task of the family runs as it is: z is never read
+                z = np.zeros(self.task_rep_dim, dtype=np.float32)
             if z is None:
                 self.get_task(task_id)
             else:
