@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import copy
 from typing import Any
 
-import gymnasium as gym
 from gymnasium import spaces
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout
+from sb3_mattar.common.vec_env import make_team_vec_env
 
 TEAM_OBS_KEYS = ("obs", "state", "action_mask")
 
@@ -24,30 +22,8 @@ def make_task_vec_env(
 ) -> VecEnv:
     """A VecEnv of ``n_envs`` copies of a task given as a ``mattar/...`` id, gymnasium id, TeamEnv,
     PettingZoo ParallelEnv or VecEnv (through :func:`sb3_mattar.common.vec_env.make_team_vec_env`)."""
-    try:
-        from sb3_mattar.common.vec_env import make_team_vec_env
-    except ImportError:  # pragma: no cover - only while the env package is incomplete
-        make_team_vec_env = _fallback_make_vec_env
     vec_env = make_team_vec_env(env, n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls, env_kwargs=env_kwargs)
     check_team_spaces(vec_env, env)
-    return vec_env
-
-
-def _fallback_make_vec_env(
-    env: Any, n_envs: int = 1, seed: int | None = None, vec_env_cls: type[VecEnv] | None = None, env_kwargs: Any = None
-) -> VecEnv:
-    if isinstance(env, VecEnv):
-        return env
-    if isinstance(env, str):
-        env = gym.make(env, **(env_kwargs or {}))
-    if not isinstance(env, gym.Env):
-        raise TypeError(
-            f"expected a task: an env id, a TeamEnv, a PettingZoo ParallelEnv or a VecEnv, got {type(env).__name__}"
-        )
-    copies = [env] + [copy.deepcopy(env) for _ in range(n_envs - 1)]
-    vec_env = (vec_env_cls or DummyVecEnv)([lambda e=e: Monitor(e) for e in copies])
-    if seed is not None:
-        vec_env.seed(seed)
     return vec_env
 
 
