@@ -14,18 +14,7 @@ from stable_baselines3.common.logger import KVWriter, Logger
 
 from sb3_mattar import MATTAR, LayoutError
 from sb3_mattar.common.vec_env import get_layout, make_team_vec_env
-
-# small and fast: a few hundred steps, tiny batches
-# phase 1 kept tiny: these tests are about the policy side
-FAST = {
-    "n_envs": 2,
-    "batch_size": 4,
-    "buffer_size": 50,
-    "target_update_interval": 10,
-    "seed": 0,
-    "repr_steps": 200,
-    "repr_updates": 5,
-}
+from tests._settings import FAST
 
 
 class RecordingWriter(KVWriter):

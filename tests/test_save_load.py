@@ -8,17 +8,7 @@ import torch as th
 
 from sb3_mattar import MATTAR
 from sb3_mattar.common.vec_env import get_layout, make_team_vec_env
-
-# phase 1 kept tiny: these tests are about the policy side
-FAST = {
-    "n_envs": 2,
-    "batch_size": 4,
-    "buffer_size": 50,
-    "target_update_interval": 10,
-    "seed": 0,
-    "repr_steps": 200,
-    "repr_updates": 5,
-}
+from tests._settings import FAST
 
 
 def state_dicts_equal(a: dict, b: dict) -> bool:
