@@ -29,6 +29,7 @@ FAMILY_SAMPLES = [
     "mattar/Navigation-unseen-3-v0",
     "mattar/MPESpread-2-v0",
     "mattar/MPESpread-4-v0",
+    "mattar/MPE2Spread-3-v0",
 ]
 
 
@@ -72,6 +73,7 @@ def test_every_size_is_registered():
         assert f"mattar/Navigation-unseen-{k}-v0" in gym.registry
     for n in range(2, 11):
         assert f"mattar/MPESpread-{n}-v0" in gym.registry
+        assert f"mattar/MPE2Spread-{n}-v0" in gym.registry
 
 
 @pytest.mark.parametrize(
@@ -109,7 +111,7 @@ def test_registration_tolerates_a_second_import():
 def test_registering_does_not_import_mpe2():
     code = (
         "import sys, gymnasium, sb3_mattar; "
-        "assert 'mattar/MPESpread-3-v0' in gymnasium.registry; print('mpe2' in sys.modules)"
+        "assert 'mattar/MPE2Spread-3-v0' in gymnasium.registry; print('mpe2' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
@@ -118,7 +120,7 @@ def test_registering_does_not_import_mpe2():
 def test_mpe_without_mpe2_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "mpe2", None)  # makes `import mpe2` raise ImportError
     with pytest.raises(ImportError, match=r"pip install sb3_mattar\[mpe\]"):
-        make_parallel_env("mattar/MPESpread-3-v0")
+        make_parallel_env("mattar/MPE2Spread-3-v0")
 
 
 def test_unknown_task():
@@ -127,7 +129,7 @@ def test_unknown_task():
 
 
 # -- layouts ------------------------------------------------------------------------------------
-@pytest.mark.parametrize("family", ["Spread", "Gather", "Navigation", "MPESpread"])
+@pytest.mark.parametrize("family", ["Spread", "Gather", "Navigation", "MPESpread", "MPE2Spread"])
 def test_widths_equal_across_a_family(family):
     ids = [t for t in TASKS if t.startswith(f"mattar/{family}-") and t != "mattar/Navigation-v0"]
     assert len(ids) >= 8
@@ -151,7 +153,7 @@ def test_grid_layout_groups(task, other):
 
 
 def test_mpe_layout_matches_the_observation():
-    env = make_parallel_env("mattar/MPESpread-3-v0")
+    env = make_parallel_env("mattar/MPE2Spread-3-v0")
     obs, _ = env.reset(seed=0)
     layout = env.layout
     assert layout.own_width == 4 and layout.obs_group("landmark").count == 3 and layout.obs_group("ally").count == 2

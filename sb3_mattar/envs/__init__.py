@@ -6,7 +6,9 @@ the PettingZoo ``ParallelEnv`` of a task.
 
 Ids: ``mattar/Spread-<N>-v0`` (N = 2..12, 15), ``mattar/Gather-<N>-v0`` (N = 2..15),
 ``mattar/Navigation-<k>-v0`` (source goals k = 0..7), ``mattar/Navigation-unseen-<k>-v0``,
-``mattar/Navigation-v0`` (pass ``goal=(row, col)``) and ``mattar/MPESpread-<N>-v0`` (N = 2..10, needs mpe2).
+``mattar/Navigation-v0`` (pass ``goal=(row, col)``), ``mattar/MPESpread-<N>-v0`` (N = 2..10: mpe2's
+``simple_spread`` re-implemented as a batched numpy core, no mpe2 needed) and ``mattar/MPE2Spread-<N>-v0``
+(the same task run by mpe2 itself, needs the ``mpe`` extra).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pettingzoo import ParallelEnv
 from sb3_mattar.envs.base import BatchedParallelEnv, BatchedTaskCore
 from sb3_mattar.envs.grid import GATHER_SIZES, SPREAD_SIZES, GatherEnv, SpreadEnv
 from sb3_mattar.envs.mpe import MPESpreadEnv
+from sb3_mattar.envs.mpe_core import BatchedMPESpreadEnv, MPESpreadCore
 from sb3_mattar.envs.navigation import SOURCE_GOALS, UNSEEN_GOALS, NavigationEnv
 
 NAMESPACE = "mattar"
@@ -38,7 +41,8 @@ for _k in range(len(UNSEEN_GOALS)):
     TASKS[f"{NAMESPACE}/Navigation-unseen-{_k}-v0"] = (NavigationEnv, {"goal": UNSEEN_GOALS[_k]})
 TASKS[f"{NAMESPACE}/Navigation-v0"] = (NavigationEnv, {})
 for _n in MPE_SIZES:
-    TASKS[f"{NAMESPACE}/MPESpread-{_n}-v0"] = (MPESpreadEnv, {"n_agents": _n})
+    TASKS[f"{NAMESPACE}/MPESpread-{_n}-v0"] = (BatchedMPESpreadEnv, {"n_agents": _n})
+    TASKS[f"{NAMESPACE}/MPE2Spread-{_n}-v0"] = (MPESpreadEnv, {"n_agents": _n})
 
 
 def _task_entry(task: str) -> tuple[str, Callable[..., ParallelEnv], dict[str, Any]]:
@@ -82,7 +86,7 @@ def make_team_env(task: str, invalid_action: str = "raise", **kwargs: Any) -> gy
 
 
 def make_batched_core(task: str, n_envs: int, **kwargs: Any) -> BatchedTaskCore | None:
-    """A batched core with ``n_envs`` copies of a task, or None if its family has none (mpe2)."""
+    """A batched core with ``n_envs`` copies of a task, or None if it has none (the mpe2-backed ``MPE2Spread``)."""
     penv = make_parallel_env(task, **kwargs)
     if isinstance(penv, BatchedParallelEnv):
         return penv.core.spawn(n_envs)
@@ -116,9 +120,11 @@ _register_smax()
 
 __all__ = [
     "TASKS",
+    "BatchedMPESpreadEnv",
     "BatchedParallelEnv",
     "BatchedTaskCore",
     "GatherEnv",
+    "MPESpreadCore",
     "MPESpreadEnv",
     "NavigationEnv",
     "SpreadEnv",

@@ -1,14 +1,21 @@
-"""mpe2 ``simple_spread`` with discrete actions behind an entity layout (the ``mpe`` extra).
+"""The MPE Spread task (mpe2 ``simple_spread`` with discrete actions) behind an entity layout.
 
-mpe2 is imported only when an env is built, so registering the ``mattar/MPESpread-<N>-v0`` ids
-works without it.
+Two implementations of one task:
+
+- ``mattar/MPESpread-<N>-v0``: :class:`~sb3_mattar.envs.mpe_core.BatchedMPESpreadEnv`, mpe2's
+  physics re-implemented as a batched numpy core (:class:`~sb3_mattar.envs.mpe_core.MPESpreadCore`),
+  so TeamEnv / TeamVecEnv step every copy in one numpy call; it does not need mpe2.
+- ``mattar/MPE2Spread-<N>-v0``: :class:`MPESpreadEnv` here, which runs mpe2 itself (the ``mpe``
+  extra; mpe2 is imported only when such an env is built). Under the same seed and actions both
+  give the same observations, states, rewards and successes (tests/test_mpe_core.py).
 
 Observation of agent i: own token ``[vel (2), pos (2)]``, then N ``"landmark"`` tokens (landmark
 position relative to agent i) and N-1 ``"ally"`` tokens (other agents relative to agent i).
 mpe2's communication slots are dropped: its agents are silent, so they are always zero.
 State: N ``"agent"`` tokens ``[pos (2), vel (2)]`` and N ``"landmark"`` tokens ``[pos (2)]``,
 read from the simulated world. Every agent gets the same global reward (``local_ratio=0``: minus
-the sum over landmarks of the distance to the nearest agent). All actions are always available.
+the sum over landmarks of the distance to the nearest agent). All actions are always available;
+the episode is truncated after ``max_cycles`` steps (25).
 
 Success (``info["is_success"]`` on the last step): at that step every landmark has an agent within
 ``success_radius`` (0.1, mpe2's capture radius).
@@ -24,7 +31,7 @@ from pettingzoo import ParallelEnv
 
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
 
-MPE_INSTALL_HINT = "mpe2 is needed for the MPESpread tasks: pip install sb3_mattar[mpe]"
+MPE_INSTALL_HINT = "mpe2 is needed for the MPE2Spread tasks (MPESpread runs without it): pip install sb3_mattar[mpe]"
 
 
 def _import_simple_spread() -> Any:
@@ -51,6 +58,9 @@ def mpe_spread_layout(n_agents: int) -> EntityLayout:
 class MPESpreadEnv(ParallelEnv):
     """mpe2 ``simple_spread_v3`` (discrete actions) as a cooperative task with an entity layout.
 
+    The env of the ``mattar/MPE2Spread-<N>-v0`` ids, for those who want mpe2 itself; the
+    ``mattar/MPESpread-<N>-v0`` ids use the faster numpy core (module docstring).
+
     :param n_agents: number of agents and landmarks N.
     :param max_cycles: steps per episode (the episode is truncated there).
     :param success_radius: distance at which a landmark counts as covered for ``is_success``.
@@ -75,7 +85,7 @@ class MPESpreadEnv(ParallelEnv):
         self.n_agents = int(n_agents)
         self.episode_limit = int(max_cycles)
         self.success_radius = float(success_radius)
-        self.task_id = task_id or f"mattar/MPESpread-{n_agents}-v0"
+        self.task_id = task_id or f"mattar/MPE2Spread-{n_agents}-v0"
         self.layout = mpe_spread_layout(self.n_agents)
         self.possible_agents = list(self._env.possible_agents)
         self.agents: list[str] = []
