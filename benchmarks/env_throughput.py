@@ -4,14 +4,15 @@ One joint step = every agent of one env acts once. Modes:
 
 - ``pettingzoo``: one PettingZoo ParallelEnv (dict API, actions from ``infos[agent]["action_mask"]``)
 - ``team_env``: one TeamEnv (``gym.make``), the gymnasium view SB3 sees
-- ``vec8``: ``make_team_vec_env(task, n_envs=8)``: a batched TeamVecEnv for the numpy families,
-  a DummyVecEnv of 8 TeamEnvs for mpe2 (it has no batched core)
+- ``vec8``: ``make_team_vec_env(task, n_envs=8)``: a batched TeamVecEnv for the numpy families
+  (``MPESpread-3`` included), a DummyVecEnv of 8 TeamEnvs for mpe2 itself (``MPE2Spread``, no batched core)
 - ``dummy8``: DummyVecEnv of 8 Monitor-wrapped TeamEnvs, for comparison
 
 Actions are drawn uniformly among the available ones with one numpy call per step (argmax of masked
 pre-drawn uniforms), so the figures are dominated by the envs. Usage::
 
     python benchmarks/env_throughput.py [--quick] [--seconds 2.0] [--out benchmarks/results/env_throughput.json]
+    python benchmarks/env_throughput.py --tasks MPESpread-3 "mpe2 N=3"  # re-measure these, merged into --out
 """
 
 from __future__ import annotations
@@ -36,8 +37,9 @@ TASKS = {
     "Spread-9": "mattar/Spread-9-v0",
     "Gather-15": "mattar/Gather-15-v0",
     "Navigation": "mattar/Navigation-0-v0",
-    "mpe2 N=3": "mattar/MPESpread-3-v0",
-    "mpe2 N=9": "mattar/MPESpread-9-v0",
+    "MPESpread-3": "mattar/MPESpread-3-v0",
+    "mpe2 N=3": "mattar/MPE2Spread-3-v0",
+    "mpe2 N=9": "mattar/MPE2Spread-9-v0",
 }
 MODES = ("pettingzoo", "team_env", "vec8", "dummy8")
 TARGETS = {("Spread-9", "pettingzoo"): 5_000, ("Spread-9", "vec8"): 30_000}
@@ -115,13 +117,50 @@ def bench_vec(task: str, seconds: float, dummy: bool, n_envs: int = 8) -> float:
     return _timed(step, seconds)
 
 
+def _machine(load_before: tuple[float, ...]) -> dict[str, object]:
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor(),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "load_average_before": [round(x, 2) for x in load_before],
+        "load_average_after": [round(x, 2) for x in os.getloadavg()],
+    }
+
+
+def _targets(results: dict[str, dict[str, float]]) -> dict[str, dict[str, object]]:
+    return {
+        f"{name} {mode}": {"target": target, "measured": results[name][mode], "met": results[name][mode] >= target}
+        for (name, mode), target in TARGETS.items()
+        if name in results
+    }
+
+
+def _merge(path: str, results: dict[str, dict[str, float]], update: dict[str, object]) -> dict[str, object]:
+    """The record at ``path`` with the re-measured ``results`` replacing its entries of the same names."""
+    with open(path) as file:
+        record = json.load(file)
+    record["results"].update(results)
+    # task ids as they are named now (the measurements of the other entries are kept as they were)
+    record["tasks"] = {name: TASKS.get(name, task) for name, task in record["tasks"].items()}
+    record["tasks"].update({name: TASKS[name] for name in results})
+    record["targets"] = _targets(record["results"])
+    record.setdefault("updates", []).append(update)
+    return record
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="0.3 s per measurement (a smoke run)")
     parser.add_argument("--seconds", type=float, default=2.0, help="seconds per measurement")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "env_throughput.json"))
+    parser.add_argument(
+        "--tasks", nargs="+", choices=list(TASKS), help="measure only these; their entries replace those of an existing --out"
+    )
     args = parser.parse_args()
     seconds = 0.3 if args.quick else args.seconds
+    names = args.tasks or list(TASKS)
 
     runners = {
         "pettingzoo": bench_pettingzoo,
@@ -133,33 +172,27 @@ def main() -> None:
     results: dict[str, dict[str, float]] = {}
     print(f"joint env-steps/s, random valid actions, {seconds:g} s per cell, load average {load_before[0]:.2f}")
     print(f"{'task':<12}" + "".join(f"{mode:>12}" for mode in MODES))
-    for name, task in TASKS.items():
-        results[name] = {mode: round(runners[mode](task, seconds), 1) for mode in MODES}
+    for name in names:
+        results[name] = {mode: round(runners[mode](TASKS[name], seconds), 1) for mode in MODES}
         print(f"{name:<12}" + "".join(f"{results[name][mode]:>12,.0f}" for mode in MODES), flush=True)
-    targets = {
-        f"{name} {mode}": {"target": target, "measured": results[name][mode], "met": results[name][mode] >= target}
-        for (name, mode), target in TARGETS.items()
-    }
+    targets = _targets(results)
     for key, value in targets.items():
         print(f"target {key}: >= {value['target']:,} -> {value['measured']:,.0f} ({'met' if value['met'] else 'NOT met'})")
-    record = {
-        "benchmark": "env_throughput",
-        "unit": "joint env-steps per second",
-        "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-        "seconds_per_measurement": seconds,
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor(),
-            "cpu_count": os.cpu_count(),
-            "python": platform.python_version(),
-            "numpy": np.__version__,
-            "load_average_before": [round(x, 2) for x in load_before],
-            "load_average_after": [round(x, 2) for x in os.getloadavg()],
-        },
-        "tasks": TASKS,
-        "results": results,
-        "targets": targets,
-    }
+    date = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    if args.tasks and os.path.exists(args.out):
+        update = {"date": date, "tasks": names, "seconds_per_measurement": seconds, "machine": _machine(load_before)}
+        record = _merge(args.out, results, update)
+    else:
+        record = {
+            "benchmark": "env_throughput",
+            "unit": "joint env-steps per second",
+            "date": date,
+            "seconds_per_measurement": seconds,
+            "machine": _machine(load_before),
+            "tasks": {name: TASKS[name] for name in names},
+            "results": results,
+            "targets": targets,
+        }
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as file:
         json.dump(record, file, indent=2)
