@@ -17,7 +17,7 @@ def test_env_throughput_benchmark_writes_results(tmp_path):
     out = tmp_path / "env_throughput.json"
     subprocess.run([sys.executable, BENCHMARK, "--seconds", "0.05", "--out", str(out)], check=True, capture_output=True)
     record = json.loads(out.read_text())
-    assert set(record["results"]) == {"Spread-4", "Spread-9", "Gather-15", "Navigation", "mpe2 N=3", "mpe2 N=9"}
+    assert set(record["results"]) == {"Spread-4", "Spread-9", "Gather-15", "Navigation", "MPESpread-3", "mpe2 N=3", "mpe2 N=9"}
     for figures in record["results"].values():
         assert set(figures) == {"pettingzoo", "team_env", "vec8", "dummy8"}
         assert all(value > 0 for value in figures.values())

@@ -113,7 +113,7 @@ def test_dispatch_id_with_vec_env_cls_uses_monitored_team_envs():
 
 
 def test_dispatch_mpe_id_gives_dummy_vec_env():
-    vec = make_team_vec_env("mattar/MPESpread-3-v0", n_envs=2, seed=0)
+    vec = make_team_vec_env("mattar/MPE2Spread-3-v0", n_envs=2, seed=0)
     assert isinstance(vec, DummyVecEnv)
     assert vec.reset()["obs"].shape == (2, 3, 14)
 
@@ -125,7 +125,7 @@ def test_dispatch_instances():
     with pytest.raises(ValueError, match="n_envs=2"):
         make_team_vec_env(env, n_envs=2)
     assert make_team_vec_env(vec) is vec
-    mpe = make_parallel_env("mattar/MPESpread-2-v0")
+    mpe = make_parallel_env("mattar/MPE2Spread-2-v0")
     vec = make_team_vec_env(mpe)
     assert isinstance(vec.envs[0].unwrapped, TeamEnv) and vec.envs[0].unwrapped.parallel_env is mpe
     spread = make_parallel_env("mattar/Spread-4-v0")
