@@ -62,6 +62,51 @@ def test_entity_attention_is_softmax_attention_with_linear_keys_and_values():
     assert th.equal(empty, th.zeros_like(empty))
 
 
+def test_folded_projections_equal_the_plain_networks():
+    """The agent network folds V into the GRU input layer and the mixer folds its queries into the key maps:
+    the same functions as the textbook forms (attention output h into ``gru_in``; 64-wide queries)."""
+    from sb3_mattar.mattar.policies import _contiguous_split, _state_tokens
+
+    env = MockTeamEnv(n_agents=3, n_enemies=2)
+    policy = make_policy(env)
+    obs, state = random_obs(env, batch=3, steps=5)
+    z = th.randn(3, policy.z_dim)
+    layout, net, mixer = env.layout, policy.agent_net, policy.mixer
+    # agent network, textbook: h = attention(e_own); x = relu(gru_in(e_own, h, z)); GRU; heads
+    own, groups, glob = _contiguous_split(layout.split_obs(obs))
+    e_own = net.own(th.cat([own, glob], dim=-1) if layout.obs_global else own)
+    h = net.attention(e_own.unsqueeze(-2), groups, layout.obs_groups).squeeze(-2)
+    z_seq = z[:, None, None, :]
+    x = th.relu(net.gru_in(e_own, h, z_seq))
+    b, t, n, _ = obs.shape
+    out, _ = net.gru(x.transpose(0, 1).reshape(t, b * n, -1))
+    g = out.view(t, b, n, -1).transpose(0, 1)
+    q_ref = net.basic_head(g, z_seq)
+    q, _ = net(obs, layout, z)
+    assert th.allclose(q[..., : q_ref.shape[-1]], q_ref, atol=1e-5)
+    # mixer, textbook: a query vector per state token, scores against every token's key
+    tokens, sglob = _contiguous_split(layout.split_state(state))
+    if layout.state_global:
+        tokens = {**tokens, "_global": sglob.unsqueeze(-2)}
+    types = _state_tokens(layout)
+    queries = th.cat([mixer.query[g.name](tokens[g.name]) for g in types], dim=-2)
+    weights_ref = mixer.attention.weights(queries, tokens, types)
+    keys = mixer.attention.key_matrix(types)
+    qk = th.cat(
+        [
+            th.nn.functional.linear(tokens[g.name], keys @ mixer.query[g.name].weight, keys @ mixer.query[g.name].bias)
+            for g in types
+        ],
+        -2,
+    )
+    assert th.allclose(mixer.attention.weights_from_keys(qk, tokens, types), weights_ref, atol=1e-6)
+    h_state, _ = mixer._state_embedding(state, layout)
+    present = th.cat([tokens[g.name].abs().sum(-1) > 0 for g in types], -1).float()
+    row = present / present.sum(-1, keepdim=True)
+    pooled_ref = (row.unsqueeze(-1) * mixer.attention.pool_weights(weights_ref, tokens, types)).sum(-2)
+    assert th.allclose(h_state, pooled_ref, atol=1e-5)
+
+
 @pytest.mark.parametrize("n_enemies", [0, 2])
 def test_gru_step_matches_sequence(n_enemies):
     """Acting one step at a time (as in rollouts) must give the Q values of the whole-sequence pass (training)."""

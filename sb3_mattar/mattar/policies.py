@@ -135,16 +135,17 @@ class EntityAttention(nn.Module):
         self.key = nn.ModuleDict({_key(g.name): nn.Linear(query_dim, g.width + 1, bias=False) for g in groups})
         self.value = nn.ModuleDict({_key(g.name): nn.Linear(g.width, out_dim) for g in groups})
 
-    def scores(self, query: th.Tensor, tokens: th.Tensor, name: str) -> th.Tensor:
-        """``q . K_j`` for queries ``[..., Q, d]`` and tokens ``[..., N, w]`` of one type -> ``[..., Q, N]``."""
-        qk = self.key[_key(name)](query)
-        return (_matmul(qk[..., :-1], tokens.transpose(-1, -2)) + qk[..., -1:]) * self.scale
+    def key_matrix(self, groups: tuple[EntityGroup, ...]) -> th.Tensor:
+        """Every type's key map stacked, ``[sum_g (w_g + 1), query_dim]``: one product projects a query into all types."""
+        return th.cat([self.key[_key(g.name)].weight for g in groups], dim=0)
 
-    def pool(self, weights: th.Tensor, tokens: th.Tensor, name: str) -> th.Tensor:
-        """``sum_j a_j V_j`` for weights ``[..., Q, N]`` over tokens ``[..., N, w]`` of one type."""
-        value = self.value[_key(name)]
-        pooled = _matmul(weights, tokens)
-        return nn.functional.linear(pooled, value.weight) + weights.sum(-1, keepdim=True) * value.bias
+    def value_matrix(self, groups: tuple[EntityGroup, ...]) -> th.Tensor:
+        """``[W_v^g, b_v^g]`` of every type side by side, ``[out_dim, sum_g (w_g + 1)]``: the map of :meth:`pooled_tokens`."""
+        parts = []
+        for g in groups:
+            value = self.value[_key(g.name)]
+            parts += [value.weight, value.bias.unsqueeze(-1)]
+        return th.cat(parts, dim=1)
 
     def forward(self, query: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
         """Attend from ``query [..., Q, d]`` over ``{type: [..., N_g, w_g]}`` -> ``[..., Q, out_dim]``."""
@@ -152,17 +153,38 @@ class EntityAttention(nn.Module):
 
     def weights(self, query: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
         """Attention weights ``[..., Q, N]`` over the concatenated tokens (zero for absent ones)."""
-        scores = th.cat([self.scores(query, tokens[g.name], g.name) for g in groups], dim=-1)
+        return self.weights_from_keys(nn.functional.linear(query, self.key_matrix(groups)), tokens, groups)
+
+    def weights_from_keys(self, qk: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
+        """:meth:`weights` from queries already projected by :meth:`key_matrix`, ``qk [..., Q, sum_g (w_g + 1)]``.
+
+        A caller whose queries are themselves a linear map of something narrower (the mixer's state
+        tokens) folds that map into the key matrix and never forms the query vectors.
+        """
+        scores, start = [], 0
+        for g in groups:
+            part = qk[..., start : start + g.width + 1]
+            scores.append(_matmul(part[..., :-1], tokens[g.name].transpose(-1, -2)) + part[..., -1:])
+            start += g.width + 1
         present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1).unsqueeze(-2)
-        return _softmax(scores.masked_fill(~present, _MASKED)) * present
+        return _softmax((th.cat(scores, dim=-1) * self.scale).masked_fill(~present, _MASKED)) * present
+
+    def pooled_tokens(self, weights: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
+        """``[sum_{j in g} a_j x_j, sum_{j in g} a_j]`` of every type side by side, ``[..., Q, sum_g (w_g + 1)]``.
+
+        The attention output is ``linear(pooled_tokens, value_matrix)``; a caller that feeds the output
+        straight into another linear layer can fold the two (see :class:`AgentNetwork`).
+        """
+        parts, start = [], 0
+        for g in groups:
+            w = weights[..., start : start + g.count]
+            parts += [_matmul(w, tokens[g.name]), w.sum(-1, keepdim=True)]
+            start += g.count
+        return th.cat(parts, dim=-1)
 
     def pool_weights(self, weights: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
-        out, start = None, 0
-        for g in groups:
-            part = self.pool(weights[..., start : start + g.count], tokens[g.name], g.name)
-            out = part if out is None else out + part
-            start += g.count
-        return out
+        """``sum_j a_j V_j`` for weights ``[..., Q, N]`` over the concatenated tokens -> ``[..., Q, out_dim]``."""
+        return nn.functional.linear(self.pooled_tokens(weights, tokens, groups), self.value_matrix(groups))
 
 
 class AgentNetwork(nn.Module):
@@ -214,12 +236,17 @@ class AgentNetwork(nn.Module):
         own, groups, glob = _contiguous_split(layout.split_obs(obs))
         z = z.contiguous() if z is not None else None
         e_own = self.own(th.cat([own, glob], dim=-1) if layout.obs_global else own)
-        if self.has_entities:
-            h = self.attention(e_own.unsqueeze(-2), groups, layout.obs_groups).squeeze(-2)
-        else:
-            h = th.zeros_like(e_own)
         z_seq = z[:, None, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T and agents
-        x = th.relu(self.gru_in(e_own, h, z_seq))
+        x = self.gru_in.parts[0](e_own)
+        if self.has_entities:
+            weights = self.attention.weights(e_own.unsqueeze(-2), groups, layout.obs_groups)
+            pooled = self.attention.pooled_tokens(weights, groups, layout.obs_groups).squeeze(-2)
+            # h = V pooled feeds only this linear layer: one product at the tokens' width instead of two at 64
+            w_h = self.gru_in.parts[1].weight @ self.attention.value_matrix(layout.obs_groups)
+            x = x + nn.functional.linear(pooled, w_h)
+        if z_seq is not None:
+            x = x + self.gru_in.parts[2](z_seq)
+        x = th.relu(x)
         # one nn.GRU call over the whole sequence, time-major (nn.GRU's own layout: no transposes inside):
         # [B, T, n, H] -> [T, B * n, H]; the output goes back as a view [B, T, n, H]
         x = x.transpose(0, 1).reshape(t, b * n, self.hidden_dim)
@@ -288,8 +315,15 @@ class AttentionMixer(nn.Module):
         tokens, glob = _contiguous_split(layout.split_state(state))
         if layout.state_global:
             tokens = {**tokens, _GLOBAL: glob.unsqueeze(-2)}
-        queries = th.cat([self.query[_key(g.name)](tokens[g.name]) for g in groups], dim=-2)
-        weights = self.attention.weights(queries, tokens, groups)  # [B, T, N, N]
+        # a query q = W_q x + b_q feeds only the key maps K: project each token straight to K q (its
+        # width + 1 per type) with the folded maps, never forming the hypernet_dim-wide queries
+        keys = self.attention.key_matrix(groups)
+        queries = [(g.name, self.query[_key(g.name)]) for g in groups]
+        qk = th.cat(
+            [nn.functional.linear(tokens[name], keys @ q.weight, keys @ q.bias) for name, q in queries],
+            dim=-2,
+        )
+        weights = self.attention.weights_from_keys(qk, tokens, groups)  # [B, T, N, N]
         # the mean over present tokens of their attention outputs = one attention with the mean weights
         present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1).to(weights.dtype)
         row = (present / present.sum(-1, keepdim=True).clamp(min=1.0)).unsqueeze(-1)
