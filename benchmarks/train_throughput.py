@@ -1,9 +1,12 @@
 """Training throughput of MATTAR: env-steps/s during ``learn()`` (updates included) and ms per update.
 
 One gradient step on a batch of 32 episodes per collected episode (``gradient_steps=1``,
-``batch_size=32``), GRU agent, on ``mattar/MPESpread-3-v0`` and ``mattar/Spread-4-v0``.
+``batch_size=32``), GRU agent, on ``mattar/MPESpread-3-v0`` (our batched numpy simple_spread),
+``mattar/MPE2Spread-3-v0`` (mpe2's own simple_spread, one Python env per copy: what the peers' figures
+were measured on) and ``mattar/Spread-4-v0``.
 
-    python benchmarks/train_throughput.py                # both tasks, 1 and 2 torch threads
+    python benchmarks/train_throughput.py                # all three tasks, one torch thread
+    python benchmarks/train_throughput.py --threads 1 2  # and two (slow when the machine is shared)
     python benchmarks/train_throughput.py --steps 20000 --threads 1
     python benchmarks/train_throughput.py --threads 1 --compare-with /tmp/base --rounds 3
 
@@ -30,7 +33,7 @@ import torch as th
 
 from sb3_mattar import MATTAR
 
-TASKS = ("mattar/MPESpread-3-v0", "mattar/Spread-4-v0")
+TASKS = ("mattar/MPESpread-3-v0", "mattar/MPE2Spread-3-v0", "mattar/Spread-4-v0")
 
 
 def measure(task: str, threads: int, steps: int, n_envs: int, n_updates: int, seed: int = 0) -> dict:
@@ -91,7 +94,7 @@ def _print(label: str, r: dict) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=list(TASKS))
-    parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--threads", nargs="+", type=int, default=[1], help="torch thread counts to measure (e.g. 1 2)")
     parser.add_argument("--steps", type=int, default=10_000, help="env steps timed inside learn()")
     parser.add_argument("--n-envs", type=int, default=8)
     parser.add_argument("--updates", type=int, default=50, help="updates timed alone for ms per update")
