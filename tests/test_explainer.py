@@ -238,30 +238,54 @@ def test_infer_returns_convex_weights_and_source_errors():
     assert no_sources.source_errors == {}
 
 
+def test_locality_term_charges_each_source_with_its_own_fit():
+    zs = dict(zip("abc", orthonormal_representations(3, 8, seed=0), strict=True))
+    th.manual_seed(0)
+    new = _targets_data(3, 200, seed=2)
+    explainer = RepresentationExplainer(new.layout, task_rep_dim=8, embed_dim=16)
+    own_fit = {k: prediction_error(explainer, new, z, seed=0) for k, z in zs.items()}
+    paper = infer_task_representation(explainer, new, zs, n_updates=1, lambda_loc=0.0, seed=0)
+    local = infer_task_representation(explainer, new, zs, n_updates=1, lambda_loc=2.0, seed=0)
+    # mu starts uniform: the first objective differs by lambda_loc times the mean own fit
+    assert local.loss_curve[0] == pytest.approx(paper.loss_curve[0] + 2.0 * np.mean(list(own_fit.values())), rel=1e-5)
+    # a dominant locality term moves the weight to the source that fits the data best on its own
+    strong = infer_task_representation(explainer, new, zs, n_updates=100, lambda_h=0.0, lambda_loc=100.0, seed=0)
+    assert strong.top(1)[0][0] == min(own_fit, key=own_fit.get) and strong.top(1)[0][1] > 0.6
+
+
 # -- the Navigation case study (paper Section 3) -----------------------------------------------------
-def _navigation_explainer(steps: int, updates: int, batch_size: int):
+def _navigation_explainer(steps: int, updates: int, batch_size: int, seed: int = 0):
     from sb3_mattar.common.vec_env import make_team_vec_env
 
     ids = [f"mattar/Navigation-{k}-v0" for k in range(8)]
-    data = {k: collect_random_transitions(make_team_vec_env(k, n_envs=8), steps, seed=i) for i, k in enumerate(ids)}
-    zs = dict(zip(ids, orthonormal_representations(8, 32, seed=0), strict=True))
-    th.manual_seed(0)
+    data = {k: collect_random_transitions(make_team_vec_env(k, n_envs=8), steps, seed=8 * seed + i) for i, k in enumerate(ids)}
+    zs = dict(zip(ids, orthonormal_representations(8, 32, seed=seed), strict=True))
+    th.manual_seed(seed)
     explainer = RepresentationExplainer(data[ids[0]].layout)
-    train_explainer(explainer, data, zs, n_updates=updates, batch_size=batch_size, seed=0)
+    train_explainer(explainer, data, zs, n_updates=updates, batch_size=batch_size, seed=seed)
     return explainer, data, zs
 
 
-def _check_unseen_goal(explainer, data, zs, k: int, steps: int, n_updates: int):
-    """Unseen goal k lies between source goals k (nearest) and k+1 (second nearest)."""
+def _unseen_rep(explainer, zs, k: int, steps: int, n_updates: int, source_data=None, **kwargs):
     from sb3_mattar.common.vec_env import make_team_vec_env
 
     new = collect_random_transitions(make_team_vec_env(f"mattar/Navigation-unseen-{k}-v0", n_envs=8), steps, seed=100 + k)
-    # lambda_h=0.01: graded weights; the default 0.1 drives mu to (almost) one source on this task
-    rep = infer_task_representation(explainer, new, zs, n_updates=n_updates, lambda_h=0.01, source_data=data, seed=0)
-    nearest = {f"mattar/Navigation-{k}-v0", f"mattar/Navigation-{(k + 1) % 8}-v0"}
+    # lambda_h=0.01 as in the case study: graded weights; 0.1 drives mu to (almost) one source on this task
+    kwargs = {"lambda_h": 0.01, **kwargs}
+    return infer_task_representation(explainer, new, zs, n_updates=n_updates, source_data=source_data, seed=0, **kwargs)
+
+
+def _nearest_two(rep, k: int) -> bool:
+    """Unseen goal k lies between source goals k (nearest) and k+1 (second nearest): mu's top two, >= 0.7 together."""
     top = rep.top(2)
-    assert {name for name, _ in top} == nearest, f"unseen goal {k}: mu {rep.weights}"
-    assert sum(w for _, w in top) >= 0.7, f"unseen goal {k}: mu {rep.weights}"
+    nearest = {f"mattar/Navigation-{k}-v0", f"mattar/Navigation-{(k + 1) % 8}-v0"}
+    return {name for name, _ in top} == nearest and sum(w for _, w in top) >= 0.7
+
+
+def _check_unseen_goal(explainer, data, zs, k: int, steps: int, n_updates: int):
+    rep = _unseen_rep(explainer, zs, k, steps, n_updates, source_data=data)
+    assert _nearest_two(rep, k), f"unseen goal {k}: mu {rep.weights}"
+    nearest = {f"mattar/Navigation-{k}-v0", f"mattar/Navigation-{(k + 1) % 8}-v0"}
     lowest = sorted(rep.source_errors, key=rep.source_errors.get)[:2]
     assert set(lowest) == nearest, f"unseen goal {k}: source errors {rep.source_errors}"
     return rep
@@ -285,6 +309,26 @@ class _one_thread:
 def test_navigation_unseen_goal_weights_nearest_sources(small_navigation):
     explainer, data, zs = small_navigation
     _check_unseen_goal(explainer, data, zs, k=3, steps=8_000, n_updates=200)
+
+
+@pytest.fixture(scope="module", params=[1, 3])
+def ci_navigation(request):
+    with _one_thread():
+        return _navigation_explainer(steps=4_000, updates=200, batch_size=128, seed=request.param)
+
+
+def test_unseen_goals_weight_the_two_nearest_sources(ci_navigation):
+    """Issue 4's rule on all eight unseen goals, at a CI budget, for two phase-1 seeds.
+
+    At this budget the paper's objective (``lambda_loc=0``) meets the rule on 2/8 (seed 1) and 3/8
+    (seed 3) goals; the locality term on 7/8 each (8/8 with seeds 0 and 2). The miss is the runner-up
+    of an almost one-hot mu (e.g. 0.95 on the nearest source, 0.03 / 0.02 on the next two).
+    """
+    explainer, _, zs = ci_navigation
+    kwargs = {"steps": 4_000, "n_updates": 150, "batch_size": 256, "eval_size": 2048}
+    reps = {k: _unseen_rep(explainer, zs, k, **kwargs) for k in range(8)}
+    misses = {k: rep.weights for k, rep in reps.items() if not _nearest_two(rep, k)}
+    assert len(misses) <= 1, f"the two nearest sources are not mu's top two (>= 0.7) for unseen goals {misses}"
 
 
 def test_inferring_on_a_source_recovers_it(small_navigation):

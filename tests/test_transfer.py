@@ -82,6 +82,24 @@ def test_infer_from_data_does_not_register(trained):
     assert rep.task_id not in trained.task_representations
 
 
+def test_lambda_loc_reaches_the_inference(trained):
+    from sb3_mattar.common.vec_env import make_team_vec_env
+    from sb3_mattar.mattar.explainer import collect_random_transitions, infer_task_representation
+
+    data = collect_random_transitions(make_team_vec_env("mattar/Navigation-unseen-1-v0", n_envs=4), 800, seed=1)
+    zs = {s: trained.get_task(s).z for s in SOURCES}
+    kwargs = {"n_updates": 20, "lr": trained.adapt_learning_rate, "lambda_h": trained.lambda_h, "seed": 0}
+    assert trained.lambda_loc == 1.0
+    try:
+        for lambda_loc in (1.0, 0.0):
+            trained.lambda_loc = lambda_loc
+            rep = trained.infer_task_representation(data, n_updates=20, seed=0)
+            expected = infer_task_representation(trained.explainer, data, zs, lambda_loc=lambda_loc, **kwargs)
+            assert rep.loss_curve == pytest.approx(expected.loss_curve, rel=1e-6), lambda_loc
+    finally:
+        trained.lambda_loc = 1.0
+
+
 def test_save_load_keeps_adapted_tasks_exactly(trained, tmp_path):
     rep = trained.adapt("mattar/Navigation-unseen-3-v0", steps=1000)
     path = tmp_path / "adapted.zip"

@@ -689,6 +689,7 @@ def infer_task_representation(
     lambda_h: float = 0.1,
     lambda1: float = 1.0,
     lambda2: float = 10.0,
+    lambda_loc: float = 1.0,
     source_data: Mapping[str, TransitionData] | None = None,
     task_id: str | None = None,
     progress_bar: bool = False,
@@ -699,13 +700,37 @@ def infer_task_representation(
     """Fit an unseen task's z as a convex combination of the source representations (paper Section 2.1).
 
     theta is frozen; ``mu = softmax(w)`` with ``w`` initialised equal (zeros, so mu starts
-    uniform); ``z = sum_i mu_i z_i``; Adam minimises ``J(mu) + lambda_h * H(mu)`` on ``data``, with
-    ``H(mu) = -sum_i mu_i log mu_i`` the Shannon entropy.
+    uniform); ``z = sum_i mu_i z_i``; Adam minimises, on ``data``,
+
+        ``J(z(mu)) + lambda_h * H(mu) + lambda_loc * sum_i mu_i J(z_i)``
+
+    with ``H(mu) = -sum_i mu_i log mu_i`` the Shannon entropy and ``J(z_i)`` the prediction loss
+    of source i's own forward model on the new data (computed once: theta is frozen).
 
     Sign of the entropy term: the paper adds ``lambda H(mu)`` "to make the learning more stable"
     without saying whether it is minimised or maximised. We *minimise* it (``+lambda_h * H``),
     which pushes mu towards few sources; use a negative ``lambda_h`` to spread mu instead.
     The uniform start is a stationary point of H, so the prediction loss breaks the tie.
+
+    Locality term (``lambda_loc``, not in the paper; ``lambda_loc=0`` is the paper's objective):
+    the explainer is affine in z, so ``z(mu)`` generates a blend of the sources' forward models,
+    and on Navigation blends of *distant* sources fit the data as well as near ones or better
+    (mostly through the reward error): with ``lambda_loc=0``, inferring on source 4 itself gave
+    mu = 0.49 on source 3 and 0.50 on source 5, and unseen goal 3 = (12, 10) got 0.8 on (12, 12)
+    and 0.2 on (12, 2), a better fit than 0.6 / 0.4 on the two nearest goals (12, 12) / (12, 7).
+    The term charges each source's weight with that source's own loss on the new data, so a
+    mixture must be made of sources that each explain the data; with ``lambda_loc=1`` the
+    objective is the blend's loss plus the expected loss of a source drawn from mu. It is linear
+    in mu (it prefers the best single source) and the blend's loss grades the weights between the
+    good sources. Both terms are prediction losses on the same data, so ``lambda_loc`` has no units
+    and keeps its meaning across task families and loss scales (unlike ``lambda_h``).
+
+    Measured on the case study's quick phase-1 budget (6 seeds x 8 unseen goals; the acceptance
+    rule: mu's two largest weights on the two nearest sources, >= 0.7 together), ``lambda_loc=1``
+    met the rule 48/48 times with ``lambda_h`` = 0 or 0.01 (and 32/32 on 4 seeds with 0.1; the
+    paper's objective: 41/48 at 0.01, 33/48 at 0.1) and kept >= 0.98 on the source itself when
+    inferring on each source (paper's objective: down to 0). ``lambda_loc=0.5`` was not enough
+    (one self-inference put 0.01 on the source).
 
     :param explainer: the trained explainer (left unchanged).
     :param data: random-policy transitions of the new task.
@@ -715,13 +740,14 @@ def infer_task_representation(
     :param lambda_h: weight of the entropy term.
     :param lambda1: weight of the observation error.
     :param lambda2: weight of the reward error.
+    :param lambda_loc: weight of the locality term ``sum_i mu_i J(z_i)``; 0 gives the paper's objective.
     :param source_data: source id -> transitions; if given, ``source_errors`` holds the
         forward-model loss (without the entropy term) on each source's data driven by the new z.
     :param task_id: id of the new task (default: ``data.task_id``).
     :param progress_bar: show a progress bar.
     :param seed: seeds the minibatch sampling.
     :param batch_size: transitions per step.
-    :param eval_size: transitions (at most) used to measure each source error.
+    :param eval_size: transitions (at most) used to measure each source error and each source's own fit.
     :return: the inferred :class:`TaskRepresentation`.
     """
     if not isinstance(data, TransitionData):
@@ -740,6 +766,7 @@ def infer_task_representation(
     requires_grad = [p.requires_grad for p in explainer.parameters()]
     explainer.requires_grad_(False)  # freeze theta
     explainer.eval()
+    own_fit = _own_fits(explainer, data, z_src, lambda1, lambda2, eval_size, seed) if lambda_loc else th.zeros_like(w)
     curve = []
     bar = _progress(n_updates, progress_bar, "inferring the task representation")
     try:
@@ -747,7 +774,7 @@ def infer_task_representation(
             mu = th.softmax(w, dim=0)
             entropy = -(mu * th.log(mu.clamp(min=1e-12))).sum()
             loss = explainer.loss(data.sample(batch_size, rng, device), mu @ z_src, lambda1, lambda2, layout=data.layout)
-            objective = loss + lambda_h * entropy
+            objective = loss + lambda_h * entropy + lambda_loc * (mu @ own_fit)
             optimizer.zero_grad()
             objective.backward()
             optimizer.step()
@@ -772,6 +799,20 @@ def infer_task_representation(
         loss_curve=curve,
         source_errors=errors,
     )
+
+
+def _own_fits(
+    explainer: RepresentationExplainer,
+    data: TransitionData,
+    z_src: th.Tensor,
+    lambda1: float,
+    lambda2: float,
+    eval_size: int,
+    seed: int | None,
+) -> th.Tensor:
+    """``J(z_i)`` of every source i on ``data``, on the fixed subset :func:`prediction_error` draws."""
+    fits = [prediction_error(explainer, data, z_i, lambda1, lambda2, eval_size, seed) for z_i in z_src]
+    return th.tensor(fits, dtype=th.float32, device=z_src.device)
 
 
 @th.no_grad()

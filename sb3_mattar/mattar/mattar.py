@@ -110,6 +110,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
     :param lambda2: weight of the reward prediction loss of the explainer.
     :param lambda_h: weight of the entropy term when inferring an unseen task's z; the objective is
         ``loss + lambda_h * H(mu)``, so a positive value *minimises* the entropy (a sparse mu).
+    :param lambda_loc: weight of the locality term ``sum_i mu_i J(z_i)`` at transfer (0: the paper's objective).
     :param repr_updates: explainer training steps in phase 1 (each sums the loss over all sources).
     :param repr_batch_size: transitions per source task per explainer training step.
     :param repr_learning_rate: Adam learning rate of the explainer.
@@ -156,6 +157,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         lambda1: float = 1.0,
         lambda2: float = 10.0,
         lambda_h: float = 0.1,
+        lambda_loc: float = 1.0,
         repr_updates: int = 2000,
         repr_batch_size: int = 256,
         repr_learning_rate: float = 1e-3,
@@ -208,6 +210,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         self.lambda1 = lambda1
         self.lambda2 = lambda2
         self.lambda_h = lambda_h
+        self.lambda_loc = lambda_loc
         self.repr_updates = repr_updates
         self.repr_batch_size = repr_batch_size
         self.repr_learning_rate = repr_learning_rate

@@ -97,8 +97,10 @@ class RepresentationMixin:
         """Infer a task's representation z = sum_i mu_i z_i with the explainer frozen (paper Section 2.1).
 
         Minimises the forward model's prediction loss on the task's random-policy data plus
-        ``lambda_h * H(mu)`` (entropy minimised: a sparse mu). Does not register the task (see
-        :meth:`adapt`).
+        ``lambda_h * H(mu)`` (entropy minimised: a sparse mu) plus ``lambda_loc * sum_i mu_i J(z_i)``
+        (each source's weight charged with that source's own loss on the data; 0 gives the paper's
+        objective, see :func:`~sb3_mattar.mattar.explainer.infer_task_representation`). Does not
+        register the task (see :meth:`adapt`).
 
         :param env_or_data: the task (env id, TeamEnv, PettingZoo env, VecEnv) or its
             :class:`~sb3_mattar.mattar.explainer.TransitionData`.
@@ -164,9 +166,7 @@ class RepresentationMixin:
         if not self.representation_ready:
             raise ValueError("the explainer is not trained yet: call learn() on the source tasks before adapt()")
 
-    def _transfer_data(
-        self, env_or_data: Any, steps: int, seed: int | None, progress_bar: bool
-    ) -> tuple[TransitionData, Any]:
+    def _transfer_data(self, env_or_data: Any, steps: int, seed: int | None, progress_bar: bool) -> tuple[TransitionData, Any]:
         self._check_transfer_ready()
         seed = self.seed if seed is None else seed
         if isinstance(env_or_data, TransitionData):
@@ -192,6 +192,7 @@ class RepresentationMixin:
             lambda_h=self.lambda_h,
             lambda1=self.lambda1,
             lambda2=self.lambda2,
+            lambda_loc=self.lambda_loc,
             source_data=self._source_data_for_errors(source_zs),
             task_id=data.task_id,
             progress_bar=progress_bar,
@@ -224,7 +225,6 @@ def _subset(data: TransitionData, n: int, seed: int | None) -> TransitionData:
         is_rows = isinstance(value, np.ndarray) and value.shape[:1] == (len(data),)
         fields[name] = value[idx] if is_rows else value
     return type(data)(**fields)
-
 
 
 def infer_task_representation(model: Any, env_or_data: Any, steps: int = 50_000, **kwargs: Any) -> TaskRepresentation:
