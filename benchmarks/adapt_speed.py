@@ -13,13 +13,13 @@ Gather family (sources 2/4/7/9, unseen 3/5).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
 
 import numpy as np
 import torch as th
+from _common import save_json  # noqa: E402  (the benchmarks folder)
 
 from sb3_mattar.common.vec_env import make_team_vec_env
 from sb3_mattar.mattar.explainer import (
@@ -110,10 +110,7 @@ def main() -> None:
     )
     if args.gather:
         results["gather"] = run_family("Gather", (3, 5), args, timed=None)
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(results, f, indent=2)
-    print(f"saved {args.out}")
+    save_json(results, args.out)
 
 
 if __name__ == "__main__":

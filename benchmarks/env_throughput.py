@@ -22,10 +22,10 @@ import json
 import os
 import platform
 import time
-from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
+from _common import RandomValid, save_json, timed  # noqa: E402  (the benchmarks folder)
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import sb3_mattar  # noqa: F401  (registers the ids)
@@ -45,29 +45,6 @@ MODES = ("pettingzoo", "team_env", "vec8", "dummy8")
 TARGETS = {("Spread-9", "pettingzoo"): 5_000, ("Spread-9", "vec8"): 30_000}
 
 
-class RandomValid:
-    """Uniform random available actions: argmax of pre-drawn uniforms over the mask."""
-
-    def __init__(self, shape: tuple[int, ...], seed: int = 0, pool: int = 1024) -> None:
-        self.noise = np.random.default_rng(seed).random((pool, *shape)) + 1e-3
-        self.i = 0
-
-    def __call__(self, mask: np.ndarray) -> np.ndarray:
-        self.i = (self.i + 1) % len(self.noise)
-        return (mask * self.noise[self.i].reshape(mask.shape)).argmax(-1)
-
-
-def _timed(step: Callable[[], int], seconds: float) -> float:
-    """Call ``step`` (returns env-steps done) until ``seconds`` have passed; return env-steps/s."""
-    for _ in range(20):  # warm up
-        step()
-    steps, start = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - start) < seconds:
-        for _ in range(20):
-            steps += step()
-    return steps / elapsed
-
-
 def bench_pettingzoo(task: str, seconds: float) -> float:
     env = make_parallel_env(task)
     agents = env.possible_agents
@@ -85,7 +62,7 @@ def bench_pettingzoo(task: str, seconds: float) -> float:
         state["infos"] = env.step(dict(zip(agents, actions.tolist(), strict=True)))[4]
         return 1
 
-    return _timed(step, seconds)
+    return timed(step, seconds)
 
 
 def bench_team_env(task: str, seconds: float) -> float:
@@ -99,7 +76,7 @@ def bench_team_env(task: str, seconds: float) -> float:
         state["obs"] = env.reset()[0] if terminated or truncated else obs
         return 1
 
-    return _timed(step, seconds)
+    return timed(step, seconds)
 
 
 def bench_vec(task: str, seconds: float, dummy: bool, n_envs: int = 8) -> float:
@@ -114,7 +91,7 @@ def bench_vec(task: str, seconds: float, dummy: bool, n_envs: int = 8) -> float:
         state["obs"] = vec.step(sample(state["obs"]["action_mask"]))[0]
         return n_envs
 
-    return _timed(step, seconds)
+    return timed(step, seconds)
 
 
 def _machine(load_before: tuple[float, ...]) -> dict[str, object]:
@@ -193,10 +170,7 @@ def main() -> None:
             "results": results,
             "targets": targets,
         }
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as file:
-        json.dump(record, file, indent=2)
-    print(f"saved {args.out}")
+    save_json(record, args.out)
 
 
 if __name__ == "__main__":

@@ -17,14 +17,13 @@ each new process pays once. Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
-from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
+from _common import RandomValid, save_json, timed  # noqa: E402  (the benchmarks folder)
 
 import sb3_mattar  # noqa: F401  (registers the ids)
 from sb3_mattar.common.vec_env import make_team_vec_env
@@ -34,33 +33,11 @@ MAPS = ("3m", "2s3z", "8m_vs_9m", "3s5z_vs_3s6z")
 BATCHES = (8, 64, 256)
 
 
-class RandomValid:
-    """Uniform random available actions: argmax of pre-drawn uniforms over the mask."""
-
-    def __init__(self, shape: tuple[int, ...], seed: int = 0, pool: int = 256) -> None:
-        self.noise = np.random.default_rng(seed).random((pool, *shape)) + 1e-3
-        self.i = 0
-
-    def __call__(self, mask: np.ndarray) -> np.ndarray:
-        self.i = (self.i + 1) % len(self.noise)
-        return (mask * self.noise[self.i].reshape(mask.shape)).argmax(-1)
-
-
-def _timed(step: Callable[[], int], seconds: float) -> float:
-    """Call ``step`` (returns env-steps done) until ``seconds`` have passed; return env-steps/s."""
-    for _ in range(5):  # warm up (compiled already)
-        step()
-    done, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        done += step()
-    return done / (time.perf_counter() - start)
-
-
 def bench_pettingzoo(map_name: str, seconds: float) -> tuple[float, float]:
     start = time.perf_counter()
     env = SMAXParallelEnv(map_name)
     obs, infos = env.reset(seed=0)
-    policy = RandomValid((env.core.n_agents, env.core.n_actions))
+    policy = RandomValid((env.core.n_agents, env.core.n_actions), pool=256)
     env.step(dict.fromkeys(env.agents, 4))
     compile_s = time.perf_counter() - start
     state = {"infos": infos}
@@ -73,14 +50,14 @@ def bench_pettingzoo(map_name: str, seconds: float) -> tuple[float, float]:
         _, _, _, _, state["infos"] = env.step(dict(zip(env.agents, actions.tolist(), strict=True)))
         return 1
 
-    return _timed(step, seconds), compile_s
+    return timed(step, seconds, warmup=5, inner=1), compile_s
 
 
 def bench_team_env(map_name: str, seconds: float) -> float:
     env = gym.make(smax_env_id(map_name))
     obs, _ = env.reset(seed=0)
     layout = env.unwrapped.layout
-    policy = RandomValid((layout.n_agents, layout.n_actions))
+    policy = RandomValid((layout.n_agents, layout.n_actions), pool=256)
     state = {"obs": obs}
 
     def step() -> int:
@@ -88,7 +65,7 @@ def bench_team_env(map_name: str, seconds: float) -> float:
         state["obs"] = env.reset()[0] if terminated or truncated else obs
         return 1
 
-    return _timed(step, seconds)
+    return timed(step, seconds, warmup=5, inner=1)
 
 
 def bench_vec(map_name: str, n_envs: int, seconds: float) -> tuple[float, float]:
@@ -96,7 +73,7 @@ def bench_vec(map_name: str, n_envs: int, seconds: float) -> tuple[float, float]
     vec_env = make_team_vec_env(smax_env_id(map_name), n_envs=n_envs, seed=0)
     obs = vec_env.reset()
     layout = vec_env.get_attr("layout")[0]
-    policy = RandomValid((n_envs, layout.n_agents, layout.n_actions))
+    policy = RandomValid((n_envs, layout.n_agents, layout.n_actions), pool=256)
     obs = vec_env.step(policy(obs["action_mask"]))[0]
     compile_s = time.perf_counter() - start
     state = {"obs": obs}
@@ -105,7 +82,7 @@ def bench_vec(map_name: str, n_envs: int, seconds: float) -> tuple[float, float]
         state["obs"] = vec_env.step(policy(state["obs"]["action_mask"]))[0]
         return n_envs
 
-    return _timed(step, seconds), compile_s
+    return timed(step, seconds, warmup=5, inner=1), compile_s
 
 
 def bench_jax(map_name: str, n_envs: int, seconds: float) -> float:
@@ -124,7 +101,7 @@ def bench_jax(map_name: str, n_envs: int, seconds: float) -> float:
         jax.block_until_ready(out[4])
         return n_envs
 
-    return _timed(step, seconds)
+    return timed(step, seconds, warmup=5, inner=1)
 
 
 def main() -> None:
@@ -166,10 +143,7 @@ def main() -> None:
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "load_avg_1m": os.getloadavg()[0]},
         "note": "CPU shared with other jobs while measured; figures are noisy lower bounds",
     }
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(payload, f, indent=2)
-    print(f"saved {args.out}")
+    save_json(payload, args.out)
 
 
 if __name__ == "__main__":

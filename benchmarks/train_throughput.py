@@ -30,6 +30,7 @@ import sys
 import time
 
 import torch as th
+from _common import save_json  # noqa: E402  (the benchmarks folder)
 
 from sb3_mattar import MATTAR
 
@@ -138,10 +139,7 @@ def main() -> None:
     if comparisons:
         payload["baseline"] = args.compare_with
         payload["comparisons"] = comparisons
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(payload, f, indent=2)
-    print(f"saved {args.out}")
+    save_json(payload, args.out)
 
 
 if __name__ == "__main__":
