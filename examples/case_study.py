@@ -3,6 +3,7 @@
     python examples/case_study.py --quick          # a few minutes on a laptop CPU
     python examples/case_study.py                  # the fuller budget
     python examples/case_study.py --ablations      # also train "w/o task rep." and "0 task rep."
+    python examples/case_study.py --all-unseen     # also transfer to all eight unseen goals
 
 Trains one MATTAR team policy on the eight source goals (phase 1: the representation explainer
 on random-policy data; phase 2: the policy conditioned on each source's fixed z), infers the
@@ -88,6 +89,28 @@ def zero_shot(model: MATTAR, unseen: str, profile: dict, seed: int, n_episodes: 
     return model.evaluate(unseen, n_episodes=n_episodes, seed=seed + 1), rep
 
 
+def source_success(model: MATTAR, seed: int, n_episodes: int) -> dict[str, float]:
+    return {s: model.evaluate(s, n_episodes=n_episodes, seed=seed + 1)["success_rate"] for s in SOURCES}
+
+
+def all_unseen(model: MATTAR, profile: dict, seed: int, n_episodes: int) -> tuple[dict[str, float], dict[str, dict]]:
+    """Zero-shot success on each of the eight unseen goals (one ``adapt`` each when the model has z), and mu's top two."""
+    success, weights = {}, {}
+    for k in range(len(UNSEEN_GOALS)):
+        result, rep = zero_shot(model, f"mattar/Navigation-unseen-{k}-v0", profile, seed, n_episodes)
+        success[f"unseen-{k}"] = result["success_rate"]
+        if rep is not None:
+            weights[f"unseen-{k}"] = {s.split("/")[-1]: round(w, 3) for s, w in rep.top(2)}
+    return success, weights
+
+
+def print_all_unseen(table: dict[str, dict[str, float]]) -> None:
+    goals = list(next(iter(table.values())))
+    print("zero-shot success | " + " | ".join(goals) + " | mean")
+    for method, row in table.items():
+        print(f"{method:17s} | " + " | ".join(f"{row[g]:.2f}" for g in goals) + f" | {np.mean(list(row.values())):.2f}")
+
+
 def plot(out: str, rep, paths: dict, unseen_goal: tuple[int, int], grid: int = 15) -> None:
     import matplotlib
 
@@ -142,6 +165,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="the small budget (a few minutes)")
     parser.add_argument("--unseen", type=int, default=3, help="unseen goal k, between source goals k and k+1")
     parser.add_argument("--ablations", action="store_true", help="also train and transfer the two ablations")
+    parser.add_argument(
+        "--all-unseen", action="store_true", help="also transfer zero-shot to all eight unseen goals (a table per method)"
+    )
     parser.add_argument("--episodes", type=int, default=32, help="evaluation episodes per task")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on small CPUs)")
@@ -156,7 +182,7 @@ def main() -> None:
 
     start = time.time()
     model = train("MATTAR", profile, args.seed, args.verbose)
-    sources_eval = {s: model.evaluate(s, n_episodes=args.episodes, seed=args.seed + 1)["success_rate"] for s in SOURCES}
+    sources_eval = source_success(model, args.seed, args.episodes)
     result, rep = zero_shot(model, unseen, profile, args.seed, args.episodes)
     summary = {
         "profile": profile,
@@ -167,6 +193,7 @@ def main() -> None:
         "weights": rep.weights,
         "source_errors": rep.source_errors,
         "source_success": sources_eval,
+        "source_success_by_method": {"MATTAR": sources_eval},
         "zero_shot": {"MATTAR": result["success_rate"]},
         "seconds": {"MATTAR": round(time.time() - start, 1)},
     }
@@ -181,13 +208,24 @@ def main() -> None:
     paths[f"unseen-{args.unseen}"] = (rollout(model, unseen, UNSEEN_GOALS[args.unseen], seed=args.seed)[0], None)
     plot(args.out, rep, paths, UNSEEN_GOALS[args.unseen])
 
+    if args.all_unseen:
+        success, weights = all_unseen(model, profile, args.seed, args.episodes)
+        summary["zero_shot_all_unseen"], summary["weights_all_unseen"] = {"MATTAR": success}, weights
+        print("mu, top two, per unseen goal:", weights)
     if args.ablations:
         for method in ("w/o task rep.", "0 task rep."):
             t0 = time.time()
             ablation = train(method, profile, args.seed, args.verbose)
+            summary["source_success_by_method"][method] = source_success(ablation, args.seed, args.episodes)
             summary["zero_shot"][method] = zero_shot(ablation, unseen, profile, args.seed, args.episodes)[0]["success_rate"]
+            if args.all_unseen:
+                summary["zero_shot_all_unseen"][method] = all_unseen(ablation, profile, args.seed, args.episodes)[0]
             summary["seconds"][method] = round(time.time() - t0, 1)
-            print(f"{method} zero-shot success on {unseen}: {summary['zero_shot'][method]:.2f}")
+            mean_src = np.mean(list(summary["source_success_by_method"][method].values()))
+            zero = summary["zero_shot"][method]
+            print(f"{method}: mean source success {mean_src:.2f}, zero-shot success on {unseen}: {zero:.2f}")
+    if args.all_unseen:
+        print_all_unseen(summary["zero_shot_all_unseen"])
 
     with open(os.path.join(args.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2, default=float)

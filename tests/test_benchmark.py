@@ -189,7 +189,7 @@ def test_config_resolution_and_errors():
     assert paper["unseen"] == ["mattar/Gather-3-v0", "mattar/Gather-5-v0", "mattar/Gather-10-v0", "mattar/Gather-15-v0"]
     assert (paper["timesteps"], paper["seeds"], paper["adapt_steps"], paper["eval_episodes"]) == (12_345, 5, 50_000, 32)
     nav = resolve_config("navigation", "quick", command="x")
-    assert len(nav["sources"]) == 8 and nav["unseen"] == ["mattar/Navigation-unseen-3-v0"]
+    assert len(nav["sources"]) == 8 and nav["unseen"] == [f"mattar/Navigation-unseen-{k}-v0" for k in range(8)]
     with pytest.raises(ValueError, match="unknown task family 'spred'"):
         resolve_config("spred", "tiny")
     with pytest.raises(ValueError, match="unknown profile"):
@@ -333,10 +333,10 @@ def test_navigation_case_study_section(tmp_path):
     with open(os.path.join(out, "report.md")) as f:
         report = f.read()
     case = report.split("## Case study")[1]
-    # unseen-3's goal (12, 10) is nearer source 1's goal (2, 12) than source 0's (2, 7)
-    assert "- unseen-3: nearest source goals 1, 0; largest mu on" in case
+    # unseen-0's goal (2, 9) is nearer source 0's goal (2, 7) than source 1's (2, 12)
+    assert "- unseen-0: nearest source goals 0, 1; largest mu on" in case
     with open(os.path.join(out, "results.json")) as f:
-        mu = json.load(f)["summary"]["mattar"]["weights"]["mattar/Navigation-unseen-3-v0"]
+        mu = json.load(f)["summary"]["mattar"]["weights"]["mattar/Navigation-unseen-0-v0"]
     top = max(mu, key=lambda s: mu[s]["mean"])
     assert f"largest mu on {task_label(top)} ({mu[top]['mean']:.2f})" in case
 

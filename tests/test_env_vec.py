@@ -202,4 +202,4 @@ def test_sb3_evaluate_policy_reads_monitor_episodes():
         warnings.simplefilter("error")  # e.g. "not wrapped with a Monitor wrapper"
         returns, lengths = evaluate_policy(RandomValidModel(), vec, n_eval_episodes=8, return_episode_rewards=True)
     assert len(returns) == len(lengths) == 8
-    assert all(1 <= length <= 30 for length in lengths) and all(-30 <= r < 1 for r in returns)
+    assert all(1 <= length <= 16 for length in lengths) and all(-16 <= r < 1 for r in returns)

@@ -342,3 +342,19 @@ def test_navigation_success_needs_both_agents():
     _, rewards, terms, truncs, infos = _step(env, [NOOP, EAST])
     assert terms["agent_0"] and not truncs["agent_0"] and infos["agent_0"]["is_success"]
     assert rewards["agent_0"] == pytest.approx(1.0 - 1 / 15)
+
+
+def test_navigation_allows_the_longest_direct_route_but_not_a_search():
+    env = NavigationEnv(goal=SOURCE_GOALS[3])  # (12, 12): a corner goal, the longest route
+    assert env.core.episode_limit == 16
+    env.reset(seed=0)
+    # the direct route: 4 moves south and 4 east put both agents within reach of (12, 12)
+    for t, move in enumerate([SOUTH] * 4 + [EAST] * 4):
+        _, _, terms, truncs, infos = _step(env, [move, move])
+        assert terms["agent_0"] == (t == 7) and not truncs["agent_0"]
+    assert infos["agent_0"]["is_success"]
+    # standing still: truncated (not terminated) on step 16, not before
+    env.reset(seed=0)
+    for t in range(16):
+        _, _, terms, truncs, _ = _step(env, [NOOP, NOOP])
+        assert not terms["agent_0"] and truncs["agent_0"] == (t == 15)

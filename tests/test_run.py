@@ -86,7 +86,7 @@ def test_two_navigation_sources_and_evaluate():
     result = model.evaluate(["mattar/Navigation-0-v0", "mattar/Navigation-4-v0"], n_episodes=4)
     assert set(result["per_task"]) == {"mattar/Navigation-0-v0", "mattar/Navigation-4-v0"}
     for r in result["per_task"].values():
-        assert r["n_episodes"] == 4 and 0.0 <= r["success_rate"] <= 1.0 and 1 <= r["mean_length"] <= 30
+        assert r["n_episodes"] == 4 and 0.0 <= r["success_rate"] <= 1.0 and 1 <= r["mean_length"] <= 16
     # the same observation shape fits both tasks: predict needs to be told which one
     obs = make_team_vec_env("mattar/Navigation-0-v0", n_envs=1).reset()
     model.current_task = None

@@ -83,9 +83,13 @@ FAMILIES: dict[str, Family] = {
     for f in (
         Family("spread", "mattar/Spread-{}-v0", ("2", "4", "7", "9"), ("3", "5", "6", "8")),
         Family("gather", "mattar/Gather-{}-v0", ("2", "4", "7", "9"), ("3", "5", "10", "15")),
-        # The case study: eight source goals; unseen goal "unseen-3" lies between source goals 3
-        # (nearest) and 4 (second nearest), as the paper's unseen goal lies near its task-4 and task-3.
-        Family("navigation", "mattar/Navigation-{}-v0", tuple(str(k) for k in range(8)), ("unseen-3",)),
+        # The case study: eight source goals; unseen goal "unseen-k" lies between source goals k
+        # (nearest) and k+1 (second nearest), as the paper's unseen goal lies near its task-4 and task-3.
+        # All eight unseen goals: one goal's zero-shot success is 0 or 1 per seed (the episode is
+        # deterministic), so it says little about a method on its own.
+        Family(
+            "navigation", "mattar/Navigation-{}-v0", tuple(str(k) for k in range(8)), tuple(f"unseen-{k}" for k in range(8))
+        ),
         # the paper's SMAC series on JaxMARL's SMAX (Tables 3 and 1; the smax extra)
         Family("smax-marines", "mattar/SMAX-{}-v0", SMAX_MARINE_SOURCES, SMAX_MARINE_UNSEEN),
         Family("smax-sz", "mattar/SMAX-{}-v0", SMAX_SZ_SOURCES, SMAX_SZ_UNSEEN),

@@ -7,7 +7,14 @@ reveal the task and a policy has to infer it from dynamics and reward. Agents ma
 
 Reward per step: ``-mean_i chebyshev(agent_i, goal) / grid_size``, plus ``success_bonus`` (1) on
 the step where both agents are within reach (Chebyshev <= 1) of the goal; the episode terminates
-there. Otherwise it is truncated after ``episode_limit`` (30) steps.
+there. Otherwise it is truncated after ``episode_limit`` (16) steps.
+
+Why 16 steps: the longest direct route (to a corner goal) takes 8 moves, so 16 leaves room to
+correct a route once the goal comes into sight, but not to search. Seeing the surroundings of
+all eight source goals takes 16 moves of pure search (a square through (9, 9), (9, 5), (5, 5) and
+(5, 9)) before the last approach, so a policy that does not know the task cannot reach every goal.
+With 30 steps it could: the policy trained without z found every goal by searching, and success no
+longer told whether the task representation was used (``docs/results.md``).
 
 Source goals, five cells from the start (``mattar/Navigation-<k>-v0``), clockwise from north
 (row 0 is north):
@@ -60,7 +67,7 @@ class NavigationCore(GridCore):
         n_agents: int = 2,
         grid_size: int = GRID_SIZE,
         sight: int = 3,
-        episode_limit: int = 30,
+        episode_limit: int = 16,
         reach: int = 1,
         success_bonus: float = 1.0,
         n_envs: int = 1,
@@ -109,7 +116,7 @@ class NavigationEnv(BatchedParallelEnv):
         goal: tuple[int, int] | None = None,
         source: int | None = None,
         sight: int = 3,
-        episode_limit: int = 30,
+        episode_limit: int = 16,
         task_id: str | None = None,
     ) -> None:
         if goal is None:
