@@ -13,7 +13,8 @@ writes three figures to ``--out``:
 - ``weights.png``: mu, the weight of each source task in the unseen task's representation;
 - ``source_errors.png``: the forward model's prediction error on each source task when driven
   by the unseen task's z (the paper's Figure 3a): low where the tasks look alike;
-- ``trajectories.png``: the agents' paths on several sources and on the unseen goal (Figure 3b).
+- ``trajectories.png``: the agents' paths on several sources and on the unseen goal (Figure 3b);
+- ``zero_shot.png`` (with ``--all-unseen``): zero-shot success of each method on each unseen goal.
 
 A ``summary.json`` beside them holds every figure printed.
 """
@@ -109,6 +110,34 @@ def print_all_unseen(table: dict[str, dict[str, float]]) -> None:
     print("zero-shot success | " + " | ".join(goals) + " | mean")
     for method, row in table.items():
         print(f"{method:17s} | " + " | ".join(f"{row[g]:.2f}" for g in goals) + f" | {np.mean(list(row.values())):.2f}")
+
+
+def plot_all_unseen(out: str, table: dict[str, dict[str, float]]) -> None:
+    """``zero_shot.png``: zero-shot success of each method on each unseen goal, as grouped bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    goals = list(next(iter(table.values())))
+    width = 0.8 / len(table)
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    for i, (method, row) in enumerate(table.items()):
+        mean = np.mean([row[g] for g in goals])
+        ax.bar(
+            np.arange(len(goals)) + (i - (len(table) - 1) / 2) * width,
+            [row[g] for g in goals],
+            width,
+            label=f"{method} (mean {mean:.2f})",
+        )
+    ax.set_xticks(range(len(goals)), goals, fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("zero-shot success")
+    ax.set_title("Zero-shot success on each unseen goal", fontsize=10)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "zero_shot.png"), dpi=120)
+    plt.close(fig)
 
 
 def plot(out: str, rep, paths: dict, unseen_goal: tuple[int, int], grid: int = 15) -> None:
@@ -226,6 +255,7 @@ def main() -> None:
             print(f"{method}: mean source success {mean_src:.2f}, zero-shot success on {unseen}: {zero:.2f}")
     if args.all_unseen:
         print_all_unseen(summary["zero_shot_all_unseen"])
+        plot_all_unseen(args.out, summary["zero_shot_all_unseen"])
 
     with open(os.path.join(args.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2, default=float)
