@@ -91,6 +91,7 @@ def zero_shot(model: MATTAR, unseen: str, profile: dict, seed: int, n_episodes: 
 
 
 def source_success(model: MATTAR, seed: int, n_episodes: int) -> dict[str, float]:
+    """Success rate on each source goal, with that goal's own z (a model without z ignores it)."""
     return {s: model.evaluate(s, n_episodes=n_episodes, seed=seed + 1)["success_rate"] for s in SOURCES}
 
 
