@@ -95,11 +95,17 @@ def source_success(model: MATTAR, seed: int, n_episodes: int) -> dict[str, float
     return {s: model.evaluate(s, n_episodes=n_episodes, seed=seed + 1)["success_rate"] for s in SOURCES}
 
 
-def all_unseen(model: MATTAR, profile: dict, seed: int, n_episodes: int) -> tuple[dict[str, float], dict[str, dict]]:
-    """Zero-shot success on each of the eight unseen goals (one ``adapt`` each when the model has z), and mu's top two."""
+def all_unseen(
+    model: MATTAR, profile: dict, seed: int, n_episodes: int, done: dict[str, tuple[dict, object]]
+) -> tuple[dict[str, float], dict[str, dict]]:
+    """Zero-shot success on each of the eight unseen goals (one ``adapt`` each when the model has z), and mu's top two.
+
+    :param done: ``zero_shot`` results already measured for this model, by task id (not measured again).
+    """
     success, weights = {}, {}
     for k in range(len(UNSEEN_GOALS)):
-        result, rep = zero_shot(model, f"mattar/Navigation-unseen-{k}-v0", profile, seed, n_episodes)
+        task_id = f"mattar/Navigation-unseen-{k}-v0"
+        result, rep = done[task_id] if task_id in done else zero_shot(model, task_id, profile, seed, n_episodes)
         success[f"unseen-{k}"] = result["success_rate"]
         if rep is not None:
             weights[f"unseen-{k}"] = {s.split("/")[-1]: round(w, 3) for s, w in rep.top(2)}
@@ -239,7 +245,7 @@ def main() -> None:
     plot(args.out, rep, paths, UNSEEN_GOALS[args.unseen])
 
     if args.all_unseen:
-        success, weights = all_unseen(model, profile, args.seed, args.episodes)
+        success, weights = all_unseen(model, profile, args.seed, args.episodes, done={unseen: (result, rep)})
         summary["zero_shot_all_unseen"], summary["weights_all_unseen"] = {"MATTAR": success}, weights
         print("mu, top two, per unseen goal:", weights)
     if args.ablations:
@@ -247,9 +253,11 @@ def main() -> None:
             t0 = time.time()
             ablation = train(method, profile, args.seed, args.verbose)
             summary["source_success_by_method"][method] = source_success(ablation, args.seed, args.episodes)
-            summary["zero_shot"][method] = zero_shot(ablation, unseen, profile, args.seed, args.episodes)[0]["success_rate"]
+            measured = zero_shot(ablation, unseen, profile, args.seed, args.episodes)
+            summary["zero_shot"][method] = measured[0]["success_rate"]
             if args.all_unseen:
-                summary["zero_shot_all_unseen"][method] = all_unseen(ablation, profile, args.seed, args.episodes)[0]
+                table = all_unseen(ablation, profile, args.seed, args.episodes, done={unseen: measured})[0]
+                summary["zero_shot_all_unseen"][method] = table
             summary["seconds"][method] = round(time.time() - t0, 1)
             mean_src = np.mean(list(summary["source_success_by_method"][method].values()))
             zero = summary["zero_shot"][method]
