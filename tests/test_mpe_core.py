@@ -69,9 +69,9 @@ def test_matches_mpe2_step_for_step(n):
 
 def test_reset_draws_mpe2_start_positions():
     pytest.importorskip("mpe2")
-    from mpe2 import simple_spread_v3
+    from sb3_mattar.envs.mpe import _import_simple_spread
 
-    raw = simple_spread_v3.parallel_env(N=4, continuous_actions=False, local_ratio=0.0, max_cycles=25)
+    raw = _import_simple_spread().parallel_env(N=4, continuous_actions=False, local_ratio=0.0, max_cycles=25)
     core = MPESpreadCore(n_agents=4, n_envs=2)
     core.reset(seeds=[3, 42])
     for b, seed in enumerate((3, 42)):

@@ -319,12 +319,13 @@ def test_error_missing_episode_limit():
 
 
 def test_raw_pettingzoo_env_runs_with_the_flat_fallback():
-    from mpe2 import simple_spread_v3
+    from sb3_mattar.envs.mpe import _import_simple_spread
 
-    raw = simple_spread_v3.parallel_env(N=3, continuous_actions=False, local_ratio=0.0, max_cycles=4)
+    simple_spread = _import_simple_spread()
+    raw = simple_spread.parallel_env(N=3, continuous_actions=False, local_ratio=0.0, max_cycles=4)
     with pytest.warns(UserWarning, match="declares no entity layout"):
         env = TeamEnv(raw)
-    assert (env.episode_limit, env.task_id, env.layout.obs_dim) == (4, "simple_spread_v3", 18)
+    assert (env.episode_limit, env.task_id, env.layout.obs_dim) == (4, simple_spread.__name__.split(".")[-1], 18)
     obs, _ = env.reset(seed=0)
     assert obs in env.observation_space
     ends = [env.step([0, 1, 2])[2:4] for _ in range(4)]

@@ -23,6 +23,8 @@ Success (``info["is_success"]`` on the last step): at that step every landmark h
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 from typing import Any
 
 import numpy as np
@@ -31,15 +33,34 @@ from pettingzoo import ParallelEnv
 
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
 
-MPE_INSTALL_HINT = "mpe2 is needed for the MPE2Spread tasks (MPESpread runs without it): pip install sb3_mattar[mpe]"
+#: The mpe2 releases the ``MPE2Spread`` tasks are tested with (the ``mpe`` extra installs one of them).
+#: mpe2 1.0 and 1.1 ship ``simple_spread_v3``; 1.2 replaced it with ``simple_spread_v4``, whose
+#: episodes end the same way while ``terminate_on_success`` is off (as here).
+SUPPORTED_MPE2 = ">=1.0,<1.3"
+MPE_INSTALL_HINT = (
+    f"mpe2 is needed for the MPE2Spread tasks (MPESpread runs without it): pip install 'sb3_mattar[mpe]' "
+    f"(mpe2{SUPPORTED_MPE2})"
+)
+_SPREAD_MODULES = ("simple_spread_v4", "simple_spread_v3")  # newest first
 
 
 def _import_simple_spread() -> Any:
+    """mpe2's simple_spread module, whichever version of it the installed mpe2 ships.
+
+    :raises ImportError: saying whether mpe2 is missing or has no simple_spread we know.
+    """
     try:
-        from mpe2 import simple_spread_v3
+        import mpe2
     except ImportError as err:
-        raise ImportError(MPE_INSTALL_HINT) from err
-    return simple_spread_v3
+        raise ImportError(f"mpe2 is not installed. {MPE_INSTALL_HINT}") from err
+    for name in _SPREAD_MODULES:
+        if importlib.util.find_spec(f"mpe2.{name}") is not None:
+            return importlib.import_module(f"mpe2.{name}")
+    version = getattr(mpe2, "__version__", "unknown")
+    raise ImportError(
+        f"the installed mpe2 {version} has none of {', '.join(_SPREAD_MODULES)}; the MPE2Spread tasks "
+        f"support mpe2{SUPPORTED_MPE2}: pip install 'mpe2{SUPPORTED_MPE2}' (MPESpread needs no mpe2)"
+    )
 
 
 def mpe_spread_layout(n_agents: int) -> EntityLayout:
@@ -56,7 +77,7 @@ def mpe_spread_layout(n_agents: int) -> EntityLayout:
 
 
 class MPESpreadEnv(ParallelEnv):
-    """mpe2 ``simple_spread_v3`` (discrete actions) as a cooperative task with an entity layout.
+    """mpe2 ``simple_spread`` (``_v3`` or ``_v4``, discrete actions) as a cooperative task with an entity layout.
 
     The env of the ``mattar/MPE2Spread-<N>-v0`` ids, for those who want mpe2 itself; the
     ``mattar/MPESpread-<N>-v0`` ids use the faster numpy core (module docstring).
@@ -65,7 +86,7 @@ class MPESpreadEnv(ParallelEnv):
     :param max_cycles: steps per episode (the episode is truncated there).
     :param success_radius: distance at which a landmark counts as covered for ``is_success``.
     :param task_id: name of the task.
-    :param kwargs: more keyword arguments of ``simple_spread_v3.parallel_env``.
+    :param kwargs: more keyword arguments of mpe2's ``simple_spread_v*.parallel_env``.
     """
 
     metadata = {"name": "mattar_mpe_spread", "render_modes": [], "is_parallelizable": True}
@@ -78,9 +99,9 @@ class MPESpreadEnv(ParallelEnv):
         task_id: str | None = None,
         **kwargs: Any,
     ) -> None:
-        simple_spread_v3 = _import_simple_spread()
+        simple_spread = _import_simple_spread()
         kwargs = {"local_ratio": 0.0, **kwargs}
-        self._env = simple_spread_v3.parallel_env(N=n_agents, continuous_actions=False, max_cycles=max_cycles, **kwargs)
+        self._env = simple_spread.parallel_env(N=n_agents, continuous_actions=False, max_cycles=max_cycles, **kwargs)
         self._world = self._env.unwrapped.world
         self.n_agents = int(n_agents)
         self.episode_limit = int(max_cycles)

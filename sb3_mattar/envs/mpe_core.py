@@ -1,4 +1,6 @@
-"""A batched numpy simple_spread: mpe2's ``simple_spread_v3`` physics for B copies at once.
+"""A batched numpy simple_spread: mpe2's ``simple_spread`` physics for B copies at once.
+
+(mpe2 1.0 and 1.1 call it ``simple_spread_v3``, 1.2 ``simple_spread_v4``; the physics is the same.)
 
 :class:`MPESpreadCore` reproduces mpe2's maths (discrete actions, ``local_ratio=0``) on arrays
 ``pos [B, N, 2]``, ``vel [B, N, 2]`` and ``landmarks [B, N, 2]``, so a vector step is a handful
