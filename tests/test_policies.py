@@ -10,7 +10,7 @@ import torch as th
 from conftest import MockTeamEnv
 
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
-from sb3_mattar.mattar.policies import EntityAttention, PINPolicy
+from sb3_mattar.mattar.policies import EntityAttention, EntityEmbedding, PINPolicy
 
 
 def make_policy(env: MockTeamEnv, **kwargs) -> PINPolicy:
@@ -36,75 +36,131 @@ def random_obs(env: MockTeamEnv, batch: int, steps: int, seed: int = 0) -> tuple
     return th.as_tensor(np.array(obs)), th.as_tensor(np.array(states))
 
 
-def test_entity_attention_is_softmax_attention_with_linear_keys_and_values():
+def _plain_attention(attention: EntityAttention, query_in: th.Tensor, emb: th.Tensor, present: th.Tensor) -> th.Tensor:
+    """Textbook multi-head attention: queries, keys and values formed token by token, one softmax per head."""
+    h, d = attention.n_heads, attention.head_dim
+    q = attention.query(query_in).unflatten(-1, (h, d))  # [..., Q, H, d]
+    k = attention.key(emb).unflatten(-1, (h, d))  # [..., N, H, d]
+    v = attention.value(emb).unflatten(-1, (h, -1))  # [..., N, H, d_v]
+    scores = th.einsum("...qhd,...nhd->...hqn", q, k) / math.sqrt(d)
+    weights = th.softmax(scores.masked_fill(~present[..., None, None, :], -math.inf), dim=-1)
+    weights = th.nan_to_num(weights)  # a query with nothing present: zero weights
+    return th.einsum("...hqn,...nhv->...qhv", weights, v).flatten(-2)
+
+
+@pytest.mark.parametrize("n_heads", [1, 4])
+def test_entity_attention_folded_equals_textbook_attention(n_heads):
     th.manual_seed(0)
-    d = 8
     groups = (EntityGroup("ally", 3, 2), EntityGroup("landmark", 2, 3))
-    attention = EntityAttention(groups, d, 5)
-    query = th.randn(4, 2, d)
+    embedding = EntityEmbedding(groups, 16)
+    attention = EntityAttention(12, 16, 8, n_heads, 20)
     tokens = {"ally": th.randn(4, 3, 2), "landmark": th.randn(4, 2, 3)}
     tokens["ally"][:, 1] = 0.0  # absent
-    ours = attention(query, tokens, groups)
-    # reference: every token projected to its key and value, one softmax over all present tokens
-    keys, values, present = [], [], []
-    for g in groups:
-        k = attention.key[g.name].weight  # [w + 1, d]: W_k^T and the key bias direction
-        x = tokens[g.name]
-        keys.append(th.cat([x, th.ones_like(x[..., :1])], -1) @ k)  # [4, N_g, d]
-        values.append(attention.value[g.name](x))
-        present.append(x.abs().sum(-1) > 0)
-    keys, values, present = th.cat(keys, 1), th.cat(values, 1), th.cat(present, 1)
-    scores = query @ keys.transpose(-1, -2) / math.sqrt(d)
-    weights = th.softmax(scores.masked_fill(~present[:, None], -math.inf), dim=-1)
-    assert th.allclose(ours, weights @ values, atol=1e-5)
-    # nothing present: zero, not NaN
-    empty = attention(query, {k: th.zeros_like(v) for k, v in tokens.items()}, groups)
-    assert th.equal(empty, th.zeros_like(empty))
+    tokens["ally"][0] = 0.0
+    tokens["landmark"][0] = 0.0  # nothing present in row 0
+    emb, present = embedding(tokens, groups)
+    query_in = th.randn(4, 2, 12)  # two queries per row
+    qk = th.nn.functional.linear(query_in, *attention.query_key_map()).flatten(-2, -1).view(4, 2 * n_heads, 16)
+    weights = attention.weights(qk, emb, present).view(4, 2, n_heads, -1)
+    ours = attention.outputs(weights @ emb.unsqueeze(1), weights.sum(-1))
+    reference = _plain_attention(attention, query_in, emb, present)
+    assert th.allclose(ours, reference, atol=1e-5)
+    # nothing present: every head outputs zero, not NaN
+    assert th.equal(ours[0], th.zeros_like(ours[0]))
+    # the fold into a following linear layer is the same map
+    weight = th.randn(7, 20)
+    w_fold, c_fold = attention.folded_output(weight)
+    folded = th.nn.functional.linear((weights @ emb.unsqueeze(1)).flatten(-2), w_fold) + th.nn.functional.linear(
+        weights.sum(-1), c_fold
+    )
+    assert th.allclose(folded, reference @ weight.T, atol=1e-4)
 
 
-def test_folded_projections_equal_the_plain_networks():
-    """The agent network folds V into the GRU input layer and the mixer folds its queries into the key maps:
-    the same functions as the textbook forms (attention output h into ``gru_in``; 64-wide queries)."""
+@pytest.mark.parametrize("n_heads", [1, 2])
+def test_networks_equal_their_textbook_forms(n_heads):
+    """Agent network and mixer, written out plainly (per-type embeddings, textbook attention, concatenated
+    inputs): the folded modules compute the same functions."""
     from sb3_mattar.mattar.policies import _contiguous_split, _state_tokens
 
     env = MockTeamEnv(n_agents=3, n_enemies=2)
-    policy = make_policy(env)
+    policy = make_policy(env, n_heads=n_heads, attn_dim=16)
     obs, state = random_obs(env, batch=3, steps=5)
     z = th.randn(3, policy.z_dim)
     layout, net, mixer = env.layout, policy.agent_net, policy.mixer
-    # agent network, textbook: h = attention(e_own); x = relu(gru_in(e_own, h, z)); GRU; heads
+    # agent network: h = attention(own embedding over the entity embeddings); x = relu(W [e_own, h, z]); GRU; heads
     own, groups, glob = _contiguous_split(layout.split_obs(obs))
     e_own = net.own(th.cat([own, glob], dim=-1) if layout.obs_global else own)
-    h = net.attention(e_own.unsqueeze(-2), groups, layout.obs_groups).squeeze(-2)
+    emb = th.cat([th.relu(net.entities.embed[g.name](groups[g.name])) for g in layout.obs_groups], -2)
+    present = th.cat([groups[g.name].abs().sum(-1) > 0 for g in layout.obs_groups], -1)
+    h = _plain_attention(net.attention, e_own.unsqueeze(-2), emb, present).squeeze(-2)
     z_seq = z[:, None, None, :]
-    x = th.relu(net.gru_in(e_own, h, z_seq))
+    w_in = th.cat([part.weight for part in net.gru_in.parts], dim=1)
+    x = th.relu(th.cat([e_own, h, z_seq.expand(*e_own.shape[:-1], -1)], -1) @ w_in.T + net.gru_in.parts[0].bias)
     b, t, n, _ = obs.shape
     out, _ = net.gru(x.transpose(0, 1).reshape(t, b * n, -1))
     g = out.view(t, b, n, -1).transpose(0, 1)
-    q_ref = net.basic_head(g, z_seq)
+    q_basic = net.basic_head(g, z_seq)
+    e_enemy = emb[..., -layout.n_targets :, :]
+    q_target = net.target_head(e_enemy, g.unsqueeze(-2), z_seq.unsqueeze(-2)).squeeze(-1)
     q, _ = net(obs, layout, z)
-    assert th.allclose(q[..., : q_ref.shape[-1]], q_ref, atol=1e-5)
-    # mixer, textbook: a query vector per state token, scores against every token's key
-    tokens, sglob = _contiguous_split(layout.split_state(state))
-    if layout.state_global:
-        tokens = {**tokens, "_global": sglob.unsqueeze(-2)}
+    assert th.allclose(q, th.cat([q_basic, q_target], -1), atol=1e-5)
+    # mixer: every state token queries every token; h_state = mean over present tokens of the outputs
+    tokens, _ = _contiguous_split(layout.split_state(state))
     types = _state_tokens(layout)
-    queries = th.cat([mixer.query[g.name](tokens[g.name]) for g in types], dim=-2)
-    weights_ref = mixer.attention.weights(queries, tokens, types)
-    keys = mixer.attention.key_matrix(types)
-    qk = th.cat(
-        [
-            th.nn.functional.linear(tokens[g.name], keys @ mixer.query[g.name].weight, keys @ mixer.query[g.name].bias)
-            for g in types
-        ],
-        -2,
-    )
-    assert th.allclose(mixer.attention.weights_from_keys(qk, tokens, types), weights_ref, atol=1e-6)
-    h_state, _ = mixer._state_embedding(state, layout)
-    present = th.cat([tokens[g.name].abs().sum(-1) > 0 for g in types], -1).float()
-    row = present / present.sum(-1, keepdim=True)
-    pooled_ref = (row.unsqueeze(-1) * mixer.attention.pool_weights(weights_ref, tokens, types)).sum(-2)
-    assert th.allclose(h_state, pooled_ref, atol=1e-5)
+    emb_s = th.cat([th.relu(mixer.entities.embed[g.name](tokens[g.name])) for g in types], -2)
+    present_s = th.cat([tokens[g.name].abs().sum(-1) > 0 for g in types], -1)
+    outs = _plain_attention(mixer.attention, emb_s, emb_s, present_s)  # [B, T, N, d]
+    row = present_s.float() / present_s.float().sum(-1, keepdim=True)
+    h_state, e_agents = mixer._state_embedding(state, layout)
+    assert th.allclose(h_state, (row.unsqueeze(-1) * outs).sum(-2), atol=1e-5)
+    assert th.allclose(e_agents, emb_s[..., : layout.n_agents, :])
+
+
+def _nearest_landmark_moves(obs: np.ndarray, layout: EntityLayout) -> tuple[np.ndarray, np.ndarray]:
+    """The move toward the nearest visible landmark (Manhattan) and which samples have one unambiguous answer."""
+    _, groups, _ = layout.split_obs(obs)
+    landmarks = groups["landmark"]  # [M, L, 3]: visible, d_row, d_col
+    dist = np.where(landmarks[..., 0] > 0, np.abs(landmarks[..., 1]) + np.abs(landmarks[..., 2]), np.inf)
+    nearest = landmarks[np.arange(len(obs)), dist.argmin(1)]
+    d_row, d_col = nearest[:, 1], nearest[:, 2]
+    moves = np.where(np.abs(d_row) > np.abs(d_col), np.where(d_row < 0, 1, 2), np.where(d_col < 0, 3, 4))
+    moves = np.where(np.abs(d_row) + np.abs(d_col) < 1e-6, 0, moves)
+    two = np.sort(dist, axis=1)[:, :2]
+    diagonal = (np.abs(np.abs(d_row) - np.abs(d_col)) < 1e-6) & (np.abs(d_row) > 1e-6)
+    return moves, np.isfinite(two[:, 0]) & (two[:, 1] - two[:, 0] > 1e-6) & ~diagonal
+
+
+@pytest.mark.parametrize("task", ["mattar/Spread-4-v0", "mattar/Spread-7-v0"])
+def test_agent_network_can_find_the_nearest_landmark(task):
+    """Capacity probe: trained supervised on random-policy observations, the agent network predicts the move
+    toward the nearest landmark. Keys linear in the raw tokens cannot (score linear in the offset: ~0.5-0.6)."""
+    from sb3_mattar.common.utils import task_layout
+    from sb3_mattar.common.vec_env import make_team_vec_env
+
+    th.manual_seed(0)
+    rng = np.random.default_rng(0)
+    vec = make_team_vec_env(task, n_envs=8, seed=0)
+    layout = task_layout(vec)
+    obs, samples = vec.reset(), []
+    for _ in range(1000):
+        samples.append(obs["obs"].reshape(-1, layout.obs_dim))
+        mask = obs["action_mask"].astype(bool)
+        obs, *_ = vec.step(np.where(mask, rng.random(mask.shape), -1.0).argmax(-1))
+    x = np.concatenate(samples)
+    y, ok = _nearest_landmark_moves(x, layout)
+    x, y = th.as_tensor(x[ok])[:, None, None, :], th.as_tensor(y[ok])
+    split = int(0.8 * len(x))
+    net = PINPolicy(vec.observation_space, vec.action_space, lambda _: 1e-3, layout=layout, use_task_rep=False).agent_net
+    optimizer = th.optim.Adam(net.parameters(), lr=1e-3)
+    for _ in range(600):
+        idx = th.as_tensor(rng.integers(0, split, 256))
+        loss = th.nn.functional.cross_entropy(net(x[idx], layout, None)[0][:, 0, 0], y[idx])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with th.no_grad():
+        accuracy = (net(x[split:], layout, None)[0][:, 0, 0].argmax(-1) == y[split:]).float().mean().item()
+    assert accuracy >= 0.9, accuracy
 
 
 @pytest.mark.parametrize("n_enemies", [0, 2])

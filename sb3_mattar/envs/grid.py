@@ -34,12 +34,13 @@ N_BASIC_ACTIONS = 5
 MOVES = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int64)
 TOKEN_WIDTH = 3  # [flag, row, col]
 
-# n_agents -> (grid size, sight, step limit), paper Appendix B as given in the issue
+# n_agents -> (grid size, sight, step limit): the grid-map table of the authors' public grid MPE code
+# (/work/shared/DESIGN.md section 6 lists it); Gather uses the same sizes up to 9 agents
 SPREAD_SIZES: dict[int, tuple[int, int, int]] = {
     2: (6, 5, 50),
     3: (8, 7, 50),
     4: (10, 9, 50),
-    5: (10, 9, 50),
+    5: (12, 11, 50),
     6: (15, 14, 50),
     **dict.fromkeys(range(7, 11), (15, 14, 70)),
     11: (18, 17, 70),

@@ -105,116 +105,145 @@ def _contiguous_split(parts: tuple) -> tuple:
     return tuple({k: v.contiguous() for k, v in p.items()} if isinstance(p, dict) else p.contiguous() for p in parts)
 
 
-def _matmul(a: th.Tensor, b: th.Tensor) -> th.Tensor:
-    """``a @ b`` for ``a [..., Q, K]``, ``b [..., K, N]``; one query row as a broadcast product (faster than tiny bmm)."""
-    if a.shape[-2] == 1:
-        return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
-    return a @ b
+class EntityEmbedding(nn.Module):
+    """Per-type entity embeddings ``e_j = ReLU(W^g x_j + b^g)`` for every token ``x_j`` of type ``g``.
+
+    The input layer of the paper's MLP_K / MLP_V (Section 2.2): keys and values are read from these
+    embeddings, not from the raw tokens. On raw tokens an attention score is linear in a relative
+    offset, so it can prefer "the most eastward landmark" but never "the nearest"; after a ReLU
+    layer per type it can (``tests/test_policies.py`` has the supervised probe).
+
+    :param groups: the entity groups (names and widths; counts come from each task).
+    :param embed_dim: embedding size.
+    """
+
+    def __init__(self, groups: tuple[EntityGroup, ...], embed_dim: int) -> None:
+        super().__init__()
+        self.embed = nn.ModuleDict({_key(g.name): nn.Linear(g.width, embed_dim) for g in groups})
+
+    def forward(self, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> tuple[th.Tensor, th.Tensor]:
+        """``{type: [..., N_g, w_g]}`` -> ``(embeddings [..., N, E], present [..., N])``, types in ``groups`` order."""
+        emb = th.relu(th.cat([self.embed[_key(g.name)](tokens[g.name]) for g in groups], dim=-2))
+        present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1)
+        return emb, present
+
+
+def _group_slice(groups: tuple[EntityGroup, ...], name: str) -> slice:
+    """Where group ``name``'s tokens sit among the concatenated tokens of ``groups``."""
+    start = 0
+    for g in groups:
+        if g.name == name:
+            return slice(start, start + g.count)
+        start += g.count
+    raise KeyError(name)
 
 
 class EntityAttention(nn.Module):
-    """Scaled dot-product attention from query vectors over entity tokens, with per-type linear keys/values.
+    """Multi-head scaled dot-product attention from query vectors over embedded entities.
 
-    For a token ``x_j`` of type ``g``, key ``K_j = W_k^g x_j + b_k^g`` and value ``V_j = W_v^g x_j + b_v^g``.
-    The score ``q . K_j = (W_k^g^T q) . x_j + q . b_k^g``: a query projected into the type's token
-    space plus a per-type offset, so keys need not be computed token by token. The output
-    ``sum_j a_j V_j = sum_g W_v^g (sum_{j in g} a_j x_j) + b_v^g sum_{j in g} a_j``. Computed this way,
-    every per-token operation runs at the token width (2-4 features) instead of the embedding width:
-    the same function as projecting every token, several times cheaper on CPU. Absent (all-zero)
-    tokens get no weight; with none present the output is zero.
+    Head h: ``q_h = W_q^h x + b_q^h``, ``K_hj = W_k^h e_j``, ``V_hj = W_v^h e_j + b_v^h`` and
+    ``out_h = softmax(q_h K_h^T / sqrt(d_h)) V_h``; the output is ``[out_1, ..., out_H]``. (A key bias
+    would add ``q_h . b_k^h`` to every score of a query alike and cancel in the softmax: there is none.)
 
-    :param groups: the entity groups (names and widths; counts come from each task).
-    :param query_dim: size of the query vectors.
-    :param out_dim: size of the values (output).
+    Computed folded, the same function with fewer wide products: the query goes straight into
+    embedding space, ``qk_h = W_k^h^T q_h / sqrt(d_h)`` (:meth:`query_key_map`), so the scores are one
+    product with the embeddings and no key is ever formed; and since ``sum_j a_hj V_hj =
+    W_v^h (sum_j a_hj e_j) + b_v^h sum_j a_hj``, values are applied to the pooled embeddings once per
+    query (:meth:`outputs`), or folded into the next linear layer (:meth:`folded_output`). Absent
+    (all-zero) tokens get no weight; with none present a head's output is zero.
+
+    :param query_dim: size of the vectors the queries are made from.
+    :param embed_dim: size of the entity embeddings.
+    :param attn_dim: size of queries and keys, over all heads.
+    :param n_heads: number of heads (divides ``attn_dim`` and ``value_dim``).
+    :param value_dim: size of the output, over all heads.
     """
 
-    def __init__(self, groups: tuple[EntityGroup, ...], query_dim: int, out_dim: int) -> None:
+    def __init__(self, query_dim: int, embed_dim: int, attn_dim: int, n_heads: int, value_dim: int) -> None:
         super().__init__()
-        self.scale = 1.0 / math.sqrt(query_dim)
-        # key[g](q) = W_k^g^T q (token space) and its type offset q . b_k^g
-        self.key = nn.ModuleDict({_key(g.name): nn.Linear(query_dim, g.width + 1, bias=False) for g in groups})
-        self.value = nn.ModuleDict({_key(g.name): nn.Linear(g.width, out_dim) for g in groups})
+        if attn_dim % n_heads or value_dim % n_heads:
+            raise ValueError(f"n_heads={n_heads} must divide attn_dim={attn_dim} and value_dim={value_dim}")
+        self.n_heads, self.embed_dim = n_heads, embed_dim
+        self.head_dim, self.value_head_dim = attn_dim // n_heads, value_dim // n_heads
+        self.query = nn.Linear(query_dim, attn_dim)
+        self.key = nn.Linear(embed_dim, attn_dim, bias=False)
+        self.value = nn.Linear(embed_dim, value_dim)
 
-    def key_matrix(self, groups: tuple[EntityGroup, ...]) -> th.Tensor:
-        """Every type's key map stacked, ``[sum_g (w_g + 1), query_dim]``: one product projects a query into all types."""
-        return th.cat([self.key[_key(g.name)].weight for g in groups], dim=0)
+    def query_key_map(self) -> tuple[th.Tensor, th.Tensor]:
+        """``(W [H * E, query_dim], b [H * E])`` with ``linear(x, W, b)`` = every head's ``W_k^h^T q_h / sqrt(d_h)``."""
+        h, d, e = self.n_heads, self.head_dim, self.embed_dim
+        w_q = self.query.weight.view(h, d, -1)
+        w_k = self.key.weight.view(h, d, e) / math.sqrt(d)
+        weight = th.einsum("hde,hdq->heq", w_k, w_q).reshape(h * e, -1)
+        bias = th.einsum("hde,hd->he", w_k, self.query.bias.view(h, d)).reshape(h * e)
+        return weight, bias
 
-    def value_matrix(self, groups: tuple[EntityGroup, ...]) -> th.Tensor:
-        """``[W_v^g, b_v^g]`` of every type side by side, ``[out_dim, sum_g (w_g + 1)]``: the map of :meth:`pooled_tokens`."""
-        parts = []
-        for g in groups:
-            value = self.value[_key(g.name)]
-            parts += [value.weight, value.bias.unsqueeze(-1)]
-        return th.cat(parts, dim=1)
+    def weights(self, qk: th.Tensor, emb: th.Tensor, present: th.Tensor) -> th.Tensor:
+        """Attention weights ``[..., R, N]`` of query rows ``qk [..., R, E]`` (from :meth:`query_key_map`) over
+        ``emb [..., N, E]`` (``present [..., N]``); zero for absent tokens."""
+        scores = qk @ emb.transpose(-1, -2)
+        present = present.unsqueeze(-2)
+        return _softmax(scores.masked_fill(~present, _MASKED)) * present
 
-    def forward(self, query: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
-        """Attend from ``query [..., Q, d]`` over ``{type: [..., N_g, w_g]}`` -> ``[..., Q, out_dim]``."""
-        return self.pool_weights(self.weights(query, tokens, groups), tokens, groups)
+    def value_maps(self) -> tuple[th.Tensor, th.Tensor]:
+        """``(W_v [H, d_v, E], b_v [H, d_v])``, the value map of each head."""
+        h = self.n_heads
+        return self.value.weight.view(h, self.value_head_dim, -1), self.value.bias.view(h, self.value_head_dim)
 
-    def weights(self, query: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
-        """Attention weights ``[..., Q, N]`` over the concatenated tokens (zero for absent ones)."""
-        return self.weights_from_keys(nn.functional.linear(query, self.key_matrix(groups)), tokens, groups)
+    def outputs(self, pooled: th.Tensor, mass: th.Tensor) -> th.Tensor:
+        """The attention output ``[..., value_dim]`` from each head's pooled embeddings ``sum_j a_hj e_j``
+        ``[..., H, E]`` and weight mass ``sum_j a_hj`` ``[..., H]`` (1, or 0 when nothing is present)."""
+        w_v, b_v = self.value_maps()
+        out = th.einsum("...he,hve->...hv", pooled, w_v) + mass.unsqueeze(-1) * b_v
+        return out.flatten(-2)
 
-    def weights_from_keys(self, qk: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
-        """:meth:`weights` from queries already projected by :meth:`key_matrix`, ``qk [..., Q, sum_g (w_g + 1)]``.
-
-        A caller whose queries are themselves a linear map of something narrower (the mixer's state
-        tokens) folds that map into the key matrix and never forms the query vectors.
-        """
-        scores, start = [], 0
-        for g in groups:
-            part = qk[..., start : start + g.width + 1]
-            scores.append(_matmul(part[..., :-1], tokens[g.name].transpose(-1, -2)) + part[..., -1:])
-            start += g.width + 1
-        present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1).unsqueeze(-2)
-        return _softmax((th.cat(scores, dim=-1) * self.scale).masked_fill(~present, _MASKED)) * present
-
-    def pooled_tokens(self, weights: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
-        """``[sum_{j in g} a_j x_j, sum_{j in g} a_j]`` of every type side by side, ``[..., Q, sum_g (w_g + 1)]``.
-
-        The attention output is ``linear(pooled_tokens, value_matrix)``; a caller that feeds the output
-        straight into another linear layer can fold the two (see :class:`AgentNetwork`).
-        """
-        parts, start = [], 0
-        for g in groups:
-            w = weights[..., start : start + g.count]
-            parts += [_matmul(w, tokens[g.name]), w.sum(-1, keepdim=True)]
-            start += g.count
-        return th.cat(parts, dim=-1)
-
-    def pool_weights(self, weights: th.Tensor, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> th.Tensor:
-        """``sum_j a_j V_j`` for weights ``[..., Q, N]`` over the concatenated tokens -> ``[..., Q, out_dim]``."""
-        return nn.functional.linear(self.pooled_tokens(weights, tokens, groups), self.value_matrix(groups))
+    def folded_output(self, weight: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """A linear layer ``weight [out, value_dim]`` applied to :meth:`outputs`, folded into the value maps:
+        ``(M [out, H * E], c [out, H])`` with ``weight @ outputs(p, s) = linear(p.flatten(-2), M) + linear(s, c)``."""
+        w_v, b_v = self.value_maps()
+        w = weight.view(weight.shape[0], self.n_heads, self.value_head_dim)
+        return th.einsum("ohv,hve->ohe", w, w_v).flatten(1), th.einsum("ohv,hv->oh", w, b_v)
 
 
 class AgentNetwork(nn.Module):
     """The agent Q-network shared by all agents (paper Figure 2c).
 
-    ``[own embedding, h, z]`` goes through a linear layer + ReLU (as pymarl's RNN agent) into the
-    GRU; the heads read ``[GRU output, z]`` (basic actions) and ``[target embedding, GRU output, z]``
-    (one Q value per target token).
+    The own token (with the global features) and every other entity token are embedded by an MLP
+    of their type; the own embedding queries the others' (:class:`EntityAttention`). ``[own
+    embedding, h, z]`` goes through a linear layer + ReLU (as pymarl's RNN agent) into the GRU; the
+    heads read ``[GRU output, z]`` (basic actions) and ``[target embedding, GRU output, z]`` (one Q
+    value per target token).
 
     :param layout: layout of one task of the family (token widths, action structure).
     :param z_dim: task representation size, 0 for no z input.
-    :param embed_dim: entity embedding and attention size.
+    :param embed_dim: entity embedding size (and the attention's value size).
     :param hidden_dim: GRU hidden size.
+    :param attn_dim: query / key size of the attention, over all heads.
+    :param n_heads: attention heads.
     """
 
-    def __init__(self, layout: EntityLayout, z_dim: int, embed_dim: int = 64, hidden_dim: int = 64) -> None:
+    def __init__(
+        self,
+        layout: EntityLayout,
+        z_dim: int,
+        embed_dim: int = 64,
+        hidden_dim: int = 64,
+        attn_dim: int = 64,
+        n_heads: int = 1,
+    ) -> None:
         super().__init__()
-        self.z_dim, self.hidden_dim = z_dim, hidden_dim
+        self.z_dim, self.hidden_dim, self.n_heads = z_dim, hidden_dim, n_heads
         self.own = nn.Sequential(nn.Linear(layout.own_width + layout.obs_global, embed_dim), nn.ReLU())
         self.has_entities = len(layout.obs_groups) > 0
         if self.has_entities:
-            # the own embedding is the query; W_q folds into the per-type key maps
-            self.attention = EntityAttention(layout.obs_groups, embed_dim, embed_dim)
+            self.entities = EntityEmbedding(layout.obs_groups, embed_dim)
+            self.attention = EntityAttention(embed_dim, embed_dim, attn_dim, n_heads, embed_dim)
         self.gru_in = CondLinear([embed_dim, embed_dim, z_dim], hidden_dim)
         self.gru = nn.GRU(hidden_dim, hidden_dim)
         self.basic_head = CondMLP([hidden_dim, z_dim], hidden_dim, layout.n_basic_actions)
         self.target_group = layout.target_group
         if self.target_group is not None:
-            width = layout.obs_group(self.target_group).width
-            self.target_embed = nn.Sequential(nn.Linear(width, embed_dim), nn.ReLU())
+            # a target's Q reads the target's entity embedding (the same MLP of its type)
             self.target_head = CondMLP([embed_dim, hidden_dim, z_dim], hidden_dim, 1)
 
     def initial_state(self, n: int) -> th.Tensor:
@@ -238,12 +267,14 @@ class AgentNetwork(nn.Module):
         e_own = self.own(th.cat([own, glob], dim=-1) if layout.obs_global else own)
         z_seq = z[:, None, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T and agents
         x = self.gru_in.parts[0](e_own)
+        emb = None
         if self.has_entities:
-            weights = self.attention.weights(e_own.unsqueeze(-2), groups, layout.obs_groups)
-            pooled = self.attention.pooled_tokens(weights, groups, layout.obs_groups).squeeze(-2)
-            # h = V pooled feeds only this linear layer: one product at the tokens' width instead of two at 64
-            w_h = self.gru_in.parts[1].weight @ self.attention.value_matrix(layout.obs_groups)
-            x = x + nn.functional.linear(pooled, w_h)
+            emb, present = self.entities(groups, layout.obs_groups)  # [B, T, n, N, E]
+            qk = nn.functional.linear(e_own, *self.attention.query_key_map()).view(b, t, n, self.n_heads, -1)
+            weights = self.attention.weights(qk, emb, present)  # [B, T, n, H, N]
+            # h feeds only gru_in: its value maps fold into gru_in's weight (one product at E per head)
+            w_h, c_h = self.attention.folded_output(self.gru_in.parts[1].weight)
+            x = x + nn.functional.linear((weights @ emb).flatten(-2), w_h) + nn.functional.linear(weights.sum(-1), c_h)
         if z_seq is not None:
             x = x + self.gru_in.parts[2](z_seq)
         x = th.relu(x)
@@ -254,7 +285,7 @@ class AgentNetwork(nn.Module):
         g = out.view(t, b, n, self.hidden_dim).transpose(0, 1)
         q = self.basic_head(g, z_seq)
         if self.target_group is not None and layout.n_targets > 0:
-            e_tgt = self.target_embed(groups[self.target_group])
+            e_tgt = emb[..., _group_slice(layout.obs_groups, self.target_group), :]
             z_tgt = z_seq.unsqueeze(-2) if z_seq is not None else None
             q_tgt = self.target_head(e_tgt, g.unsqueeze(-2), z_tgt).squeeze(-1)
             q = th.cat([q, q_tgt], dim=-1)
@@ -264,15 +295,29 @@ class AgentNetwork(nn.Module):
 class AttentionMixer(nn.Module):
     """Monotonic mixer whose hypernetworks read attention-pooled state entity tokens (paper Figure 2a).
 
+    Every state token is embedded by an MLP of its type; self-attention over the embeddings, averaged
+    over the present tokens, gives ``h_state``; agent i's first-layer weights come from ``[h_state, z,
+    agent i's embedding]``.
+
     :param layout: layout of one task of the family.
     :param z_dim: task representation size, 0 for no z input.
     :param embed_dim: mixing hidden size (QMIX's ``mixing_embed_dim``).
-    :param hypernet_dim: hidden size of the hypernetworks and the state attention.
+    :param hypernet_dim: hidden size of the hypernetworks, the state embeddings and the state attention.
+    :param attn_dim: query / key size of the state attention, over all heads.
+    :param n_heads: attention heads.
     """
 
-    def __init__(self, layout: EntityLayout, z_dim: int, embed_dim: int = 32, hypernet_dim: int = 64) -> None:
+    def __init__(
+        self,
+        layout: EntityLayout,
+        z_dim: int,
+        embed_dim: int = 32,
+        hypernet_dim: int = 64,
+        attn_dim: int = 64,
+        n_heads: int = 1,
+    ) -> None:
         super().__init__()
-        self.z_dim, self.embed_dim = z_dim, embed_dim
+        self.z_dim, self.embed_dim, self.n_heads = z_dim, embed_dim, n_heads
         self.flat = layout.agent_state_group is None
         if self.flat:
             # standard QMIX: hypernetworks of the flat state; tied to the team size of the layout
@@ -280,14 +325,10 @@ class AttentionMixer(nn.Module):
             self.hyper_w1 = CondMLP(cond, hypernet_dim, layout.n_agents * embed_dim)
         else:
             self.agent_group = layout.agent_state_group
-            groups = _state_tokens(layout)
-            # self-attention: a query per state token (linear per type), keys/values in EntityAttention
-            self.query = nn.ModuleDict({_key(g.name): nn.Linear(g.width, hypernet_dim) for g in groups})
-            self.attention = EntityAttention(groups, hypernet_dim, hypernet_dim)
-            agent_width = layout.state_group(self.agent_group).width
-            self.agent_embed = nn.Sequential(nn.Linear(agent_width, hypernet_dim), nn.ReLU())
+            self.entities = EntityEmbedding(_state_tokens(layout), hypernet_dim)
+            self.attention = EntityAttention(hypernet_dim, hypernet_dim, attn_dim, n_heads, hypernet_dim)
             cond = [hypernet_dim, z_dim]
-            # [h_state, z, agent i's state token] -> agent i's first-layer weights
+            # [h_state, z, agent i's state embedding] -> agent i's first-layer weights
             self.hyper_w1 = CondMLP([*cond, hypernet_dim], hypernet_dim, embed_dim)
         self.hyper_b1 = CondLinear(cond, embed_dim)
         self.hyper_w2 = CondMLP(cond, hypernet_dim, embed_dim)
@@ -315,21 +356,16 @@ class AttentionMixer(nn.Module):
         tokens, glob = _contiguous_split(layout.split_state(state))
         if layout.state_global:
             tokens = {**tokens, _GLOBAL: glob.unsqueeze(-2)}
-        # a query q = W_q x + b_q feeds only the key maps K: project each token straight to K q (its
-        # width + 1 per type) with the folded maps, never forming the hypernet_dim-wide queries
-        keys = self.attention.key_matrix(groups)
-        queries = [(g.name, self.query[_key(g.name)]) for g in groups]
-        qk = th.cat(
-            [nn.functional.linear(tokens[name], keys @ q.weight, keys @ q.bias) for name, q in queries],
-            dim=-2,
-        )
-        weights = self.attention.weights_from_keys(qk, tokens, groups)  # [B, T, N, N]
+        emb, present = self.entities(tokens, groups)  # [B, T, N, d]
+        b, t, n_tokens, _ = emb.shape
+        qk = nn.functional.linear(emb, *self.attention.query_key_map())  # every token queries, every head
+        weights = self.attention.weights(qk.view(b, t, n_tokens * self.n_heads, -1), emb, present)
         # the mean over present tokens of their attention outputs = one attention with the mean weights
-        present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1).to(weights.dtype)
-        row = (present / present.sum(-1, keepdim=True).clamp(min=1.0)).unsqueeze(-1)
-        mean_weights = (weights * row).sum(-2, keepdim=True)  # [B, T, 1, N]
-        h_state = self.attention.pool_weights(mean_weights, tokens, groups).squeeze(-2)
-        return h_state, self.agent_embed(tokens[self.agent_group])
+        row = present.to(weights.dtype)
+        row = (row / row.sum(-1, keepdim=True).clamp(min=1.0)).view(b, t, n_tokens, 1, 1)
+        mean_weights = (weights.view(b, t, n_tokens, self.n_heads, n_tokens) * row).sum(2)  # [B, T, H, N]
+        h_state = self.attention.outputs(mean_weights @ emb, mean_weights.sum(-1))
+        return h_state, emb[..., _group_slice(groups, self.agent_group), :]
 
 
 _GLOBAL = "_global"
@@ -354,10 +390,12 @@ class PINPolicy(BasePolicy):
     :param layout: entity layout of a task of the family (or its ``to_dict()``).
     :param task_rep_dim: size of the task representation z.
     :param use_task_rep: False removes z from both networks (the paper's "w/o task rep." ablation).
-    :param embed_dim: entity embedding / attention size of the agent network.
+    :param embed_dim: entity embedding size of the agent network (the authors' ``entity_embed_dim``).
     :param hidden_dim: GRU hidden size.
     :param mixing_embed_dim: mixer hidden size.
-    :param hypernet_dim: hidden size of the mixer's hypernetworks and state attention.
+    :param hypernet_dim: hidden size of the mixer's hypernetworks, state embeddings and state attention.
+    :param attn_dim: query / key size of both attentions, over all heads.
+    :param n_heads: heads of both attentions.
     :param optimizer_class: optimizer; Adam as EPyMARL's QMIX (pymarl's original uses
         ``th.optim.RMSprop``, which gets pymarl's ``alpha=0.99, eps=1e-5`` unless given other kwargs).
     :param optimizer_kwargs: optimizer arguments other than the learning rate.
@@ -375,6 +413,8 @@ class PINPolicy(BasePolicy):
         hidden_dim: int = 64,
         mixing_embed_dim: int = 32,
         hypernet_dim: int = 64,
+        attn_dim: int = 64,
+        n_heads: int = 1,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
@@ -392,9 +432,12 @@ class PINPolicy(BasePolicy):
             "hidden_dim": hidden_dim,
             "mixing_embed_dim": mixing_embed_dim,
             "hypernet_dim": hypernet_dim,
+            "attn_dim": attn_dim,
+            "n_heads": n_heads,
         }
-        self.agent_net = AgentNetwork(self.layout, self.z_dim, embed_dim, hidden_dim)
-        self.mixer = AttentionMixer(self.layout, self.z_dim, mixing_embed_dim, hypernet_dim)
+        attention = {"attn_dim": attn_dim, "n_heads": n_heads}
+        self.agent_net = AgentNetwork(self.layout, self.z_dim, embed_dim, hidden_dim, **attention)
+        self.mixer = AttentionMixer(self.layout, self.z_dim, mixing_embed_dim, hypernet_dim, **attention)
         self.agent_net_target = copy.deepcopy(self.agent_net)
         self.mixer_target = copy.deepcopy(self.mixer)
         for module in (self.agent_net_target, self.mixer_target):
