@@ -78,7 +78,16 @@ def test_every_size_is_registered():
 
 @pytest.mark.parametrize(
     "n, size, sight, limit",
-    [(2, 6, 5, 50), (3, 8, 7, 50), (4, 10, 9, 50), (5, 12, 11, 50), (6, 15, 14, 50), (8, 15, 14, 70), (12, 18, 17, 70), (15, 20, 19, 80)],
+    [
+        (2, 6, 5, 50),
+        (3, 8, 7, 50),
+        (4, 10, 9, 50),
+        (5, 12, 11, 50),
+        (6, 15, 14, 50),
+        (8, 15, 14, 70),
+        (12, 18, 17, 70),
+        (15, 20, 19, 80),
+    ],
 )
 def test_spread_sizes_follow_the_paper(n, size, sight, limit):
     core = make_parallel_env(f"mattar/Spread-{n}-v0").core
