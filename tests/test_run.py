@@ -80,6 +80,67 @@ def test_multi_task_round_robin_and_per_task_logs():
     assert abs(float(z2 @ z3)) < 1e-5 and abs(float(z2 @ z2) - 1) < 1e-5
 
 
+@pytest.mark.parametrize("schedule", ["per_task", "summed"])
+def test_update_schedules_sample_the_right_buffers(schedule, monkeypatch):
+    """per_task: every update reads only the buffer of the task just collected; summed: every source's."""
+    model = MATTAR("PINPolicy", ["mattar/Spread-2-v0", "mattar/Spread-3-v0"], update_schedule=schedule, **FAST)
+    calls: list[tuple[str, ...]] = []
+    original = model.train
+
+    def recording_train(gradient_steps, batch_size=None, task_ids=None):
+        chosen = tuple(task_ids) if task_ids is not None else tuple(model.training_task_ids)
+        calls.append(chosen)
+        return original(gradient_steps, batch_size, task_ids)
+
+    monkeypatch.setattr(model, "train", recording_train)
+    model.learn(800)
+    assert model._n_updates > 0 and calls
+    if schedule == "per_task":
+        assert all(len(c) == 1 for c in calls) and {c[0] for c in calls} == set(model.training_task_ids)
+    else:
+        assert all(set(c) == set(model.training_task_ids) for c in calls)
+
+
+@pytest.mark.parametrize("schedule", ["per_task", "global"])
+def test_exploration_anneals_per_task_or_over_all_steps(schedule):
+    model = MATTAR(
+        "PINPolicy",
+        ["mattar/Spread-2-v0", "mattar/Spread-3-v0"],
+        exploration_schedule=schedule,
+        exploration_steps=1000,
+        **FAST,
+    )
+    model.learn(1000)
+    runners = list(model._runners.values())
+    steps = [r.n_steps for r in runners]
+    assert sum(steps) == model.num_timesteps
+    eps = [model._epsilon(r) for r in runners]
+    if schedule == "per_task":
+        # each task is halfway through its own decay
+        assert eps == pytest.approx([1.0 - 0.95 * min(1.0, n / 1000) for n in steps])
+        assert min(eps) > 0.05
+    else:
+        assert eps == pytest.approx([model.exploration_final_eps] * 2)
+
+
+def test_td_lambda_feeds_the_td_loss():
+    kwargs = {**FAST, "use_task_rep": False}
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **kwargs)
+    model.learn(400)
+    buffer = model.get_task_buffer(model.training_task_ids[0])
+    batch = buffer.sample(8, np.random.default_rng(0))
+    layout = model.get_task(model.training_task_ids[0]).layout
+    losses = {}
+    for lam in (0.0, 0.6, 1.0):
+        model.td_lambda = lam
+        losses[lam] = model._td_loss(batch, layout, None)[0].item()
+    assert len({round(v, 6) for v in losses.values()}) == 3, losses
+    with pytest.raises(ValueError, match=r"td_lambda must be in \[0, 1\]"):
+        MATTAR("PINPolicy", "mattar/Spread-2-v0", td_lambda=1.5, **kwargs)
+    with pytest.raises(ValueError, match="update_schedule must be one of"):
+        MATTAR("PINPolicy", "mattar/Spread-2-v0", update_schedule="round_robin", **kwargs)
+
+
 def test_two_navigation_sources_and_evaluate():
     model = MATTAR("PINPolicy", ["mattar/Navigation-0-v0", "mattar/Navigation-4-v0"], **FAST)
     model.learn(200)

@@ -25,6 +25,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_mattar.common.layout import EntityLayout, LayoutError
 from sb3_mattar.common.utils import make_task_vec_env, task_episode_limit, task_id_of, task_layout
 from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches
+from sb3_mattar.mattar.losses import masked_td_loss, td_targets
 from sb3_mattar.mattar.policies import _MASKED, PINPolicy
 from sb3_mattar.mattar.representation import RepresentationMixin
 from sb3_mattar.mattar.task_rep import orthonormal_representations
@@ -32,6 +33,8 @@ from sb3_mattar.mattar.task_rep import orthonormal_representations
 SelfMATTAR = TypeVar("SelfMATTAR", bound="MATTAR")
 
 TASK_REPS = ("learned", "zero")
+UPDATE_SCHEDULES = ("per_task", "summed")
+EXPLORATION_SCHEDULES = ("per_task", "global")
 
 
 @dataclasses.dataclass
@@ -62,6 +65,7 @@ class TaskRunner:
         self.ep_rewards: deque = deque(maxlen=stats_window_size)
         self.ep_successes: deque = deque(maxlen=stats_window_size)
         self.n_episodes = 0
+        self.n_steps = 0  # env steps collected on this task (its own epsilon schedule)
 
 
 class MATTAR(RepresentationMixin, BaseAlgorithm):
@@ -71,8 +75,11 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
     several source tasks at once, each conditioned on its fixed task representation z (random
     orthonormal vectors, Gram-Schmidt). Each source task has its own VecEnv (``n_envs`` copies),
     episode buffer and z. Tasks are visited round-robin: one rollout collects ``n_envs`` episodes
-    of a task, then ``gradient_steps`` updates per collected episode follow; every update samples
-    ``batch_size`` episodes from each source buffer and sums the per-task double-Q TD losses.
+    of a task, then ``gradient_steps`` updates per collected episode follow. With
+    ``update_schedule="per_task"`` (the authors' multi-task loop) each of them is a double-Q TD
+    update on ``batch_size`` episodes of the task just collected; with ``"summed"`` every update
+    samples ``batch_size`` episodes from each source buffer and sums the per-task losses (each
+    update then costs about one single-task update per source).
 
     Defaults follow the paper / pymarl's QMIX (DESIGN.md section 3): gamma 0.99, batch 32
     episodes, buffer 5000 episodes, lr 5e-4 with Adam as EPyMARL's QMIX (pymarl's RMSprop with
@@ -96,9 +103,14 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
     :param target_update_interval: episodes (over all tasks) between hard target network updates.
     :param exploration_initial_eps: initial epsilon of epsilon-greedy.
     :param exploration_final_eps: final epsilon.
-    :param exploration_steps: env steps (over all tasks) of the linear epsilon decay.
+    :param exploration_steps: env steps of the linear epsilon decay: each task's own steps with
+        ``exploration_schedule="per_task"``, the steps of all tasks together with ``"global"``.
     :param max_grad_norm: gradient norm clip.
-    :param gradient_steps: gradient steps per collected episode (may be fractional, e.g. 0.5).
+    :param gradient_steps: gradient steps per collected episode (may be fractional, e.g. 0.25).
+    :param update_schedule: ``"per_task"`` (each update on the batch of the task just collected) or
+        ``"summed"`` (each update sums a batch of every source task).
+    :param exploration_schedule: ``"per_task"`` (epsilon anneals over each task's own steps) or ``"global"``.
+    :param td_lambda: lambda of the TD(lambda) targets; 0 gives 1-step double-Q targets.
     :param n_envs: parallel copies of each task.
     :param task_rep: ``"learned"`` (z of each task) or ``"zero"`` (z = 0 on non-source tasks: the
         paper's "0 task rep." ablation).
@@ -149,6 +161,9 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         exploration_steps: int = 50_000,
         max_grad_norm: float = 10.0,
         gradient_steps: float = 1.0,
+        update_schedule: str = "per_task",
+        exploration_schedule: str = "per_task",
+        td_lambda: float = 0.0,
         n_envs: int = 8,
         task_rep: str = "learned",
         use_task_rep: bool = True,
@@ -190,6 +205,12 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         )
         if task_rep not in TASK_REPS:
             raise ValueError(f"task_rep must be one of {TASK_REPS}, got {task_rep!r}")
+        if update_schedule not in UPDATE_SCHEDULES:
+            raise ValueError(f"update_schedule must be one of {UPDATE_SCHEDULES}, got {update_schedule!r}")
+        if exploration_schedule not in EXPLORATION_SCHEDULES:
+            raise ValueError(f"exploration_schedule must be one of {EXPLORATION_SCHEDULES}, got {exploration_schedule!r}")
+        if not 0.0 <= td_lambda <= 1.0:
+            raise ValueError(f"td_lambda must be in [0, 1], got {td_lambda}")
         if obs_dtype not in ("float32", "float16"):
             raise ValueError(f"obs_dtype must be 'float32' or 'float16', got {obs_dtype!r}")
         self.buffer_size = buffer_size
@@ -202,6 +223,9 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         self.exploration_rate = exploration_initial_eps
         self.max_grad_norm = max_grad_norm
         self.gradient_steps = gradient_steps
+        self.update_schedule = update_schedule
+        self.exploration_schedule = exploration_schedule
+        self.td_lambda = float(td_lambda)
         self.n_envs = n_envs
         self.task_rep = task_rep
         self.use_task_rep = use_task_rep
@@ -407,8 +431,10 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         return th.as_tensor(np.asarray(z, dtype=np.float32), device=self.device).reshape(1, -1).expand(batch, -1)
 
     # -- learning ------------------------------------------------------------------------------
-    def _epsilon(self) -> float:
-        frac = min(1.0, self.num_timesteps / max(1, self.exploration_steps))
+    def _epsilon(self, runner: TaskRunner) -> float:
+        """Epsilon of the linear decay, after this task's own steps (``"per_task"``) or all steps."""
+        steps = runner.n_steps if self.exploration_schedule == "per_task" else self.num_timesteps
+        frac = min(1.0, steps / max(1, self.exploration_steps))
         return self.exploration_initial_eps + frac * (self.exploration_final_eps - self.exploration_initial_eps)
 
     def learn(
@@ -457,7 +483,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
                 n_episodes = self._collect_rollout(runner, callback)
                 if n_episodes is None:
                     break
-                self._after_episodes(n_episodes)
+                self._after_episodes(n_episodes, runner)
                 if log_interval and self._rollout_index % log_interval == 0:
                     self.dump_logs()
         except KeyboardInterrupt:
@@ -491,7 +517,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         finished = 0
         while finished < n_envs:
             obs = runner.last_obs
-            self.exploration_rate = self._epsilon()
+            self.exploration_rate = self._epsilon(runner)
             actions, runner.hidden = self.policy.act(
                 th.as_tensor(obs["obs"], dtype=th.float32, device=self.device),
                 th.as_tensor(obs["action_mask"], device=self.device).bool(),
@@ -503,6 +529,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             )
             new_obs, rewards, dones, infos = vec_env.step(actions)
             self.num_timesteps += n_envs
+            runner.n_steps += n_envs
             done_idx = np.flatnonzero(dones)
             next_obs = _with_terminal_obs(new_obs, infos, done_idx)
             truncated = np.array([infos[i].get("TimeLimit.truncated", False) for i in done_idx], dtype=bool)
@@ -536,30 +563,38 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             if "is_success" in info:
                 runner.ep_successes.append(float(info["is_success"]))
 
-    def _after_episodes(self, n_episodes: int) -> None:
-        """Gradient steps owed for ``n_episodes`` new episodes, then the target update schedule."""
+    def _after_episodes(self, n_episodes: int, runner: TaskRunner) -> None:
+        """Gradient steps owed for ``n_episodes`` new episodes of ``runner``'s task, then the target update schedule."""
+        # which buffers feed the updates: the task just collected, or every source
+        task_ids = [runner.info.task_id] if self.update_schedule == "per_task" else None
+        learners = [runner] if task_ids else list(self._runners.values())
         # training starts once a buffer holds a batch; episodes before that owe no updates
-        if any(r.buffer.can_sample(self.batch_size) for r in self._runners.values()):
+        if any(r.buffer.can_sample(self.batch_size) for r in learners):
             self._gradient_step_debt += n_episodes * self.gradient_steps
             n_steps = int(self._gradient_step_debt)
             if n_steps > 0:
                 self._gradient_step_debt -= n_steps
-                self.train(n_steps)
+                self.train(n_steps, task_ids=task_ids)
         self._episodes_since_target_update += n_episodes
         if self._episodes_since_target_update >= self.target_update_interval:
             self._episodes_since_target_update %= self.target_update_interval
             self.policy.update_target()
 
-    def train(self, gradient_steps: int, batch_size: int | None = None) -> None:
-        """``gradient_steps`` updates; each sums the TD losses of a batch from every source buffer.
+    def train(self, gradient_steps: int, batch_size: int | None = None, task_ids: Sequence[str] | None = None) -> None:
+        """``gradient_steps`` updates; each sums the TD losses of a batch from each of the tasks' buffers.
 
         Tasks that share an entity layout (e.g. the eight Navigation goals) go through the networks
         as one batch, each sample with its own task's z: the same loss, far fewer small ops.
+
+        :param gradient_steps: number of updates.
+        :param batch_size: episodes per task per update (default ``batch_size``).
+        :param task_ids: the tasks whose buffers feed every update (default: every training task).
         """
         batch_size = batch_size or self.batch_size
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        runners = [r for r in self._runners.values() if r.buffer.can_sample(batch_size)]
+        chosen = self._runners.values() if task_ids is None else [self._runner(k) for k in task_ids]
+        runners = [r for r in chosen if r.buffer.can_sample(batch_size)]
         groups = _group_by_layout(runners)
         z_groups = [self._group_z(group, batch_size) for group in groups]
         params = self.policy.online_parameters()
@@ -607,11 +642,9 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             next_actions = q[:, 1:].detach().masked_fill(~avail[:, 1:], _MASKED).argmax(-1, keepdim=True)
             q_next = q_target[:, 1:].gather(-1, next_actions).squeeze(-1)
             target_tot = policy.mixer_target(q_next, state[:, 1:], layout, z)
-            targets = reward + self.gamma * (1.0 - terminated) * target_tot
-        td = (q_tot - targets) * filled
-        n_filled = filled.reshape(n_tasks, -1).sum(1)
-        loss = ((td**2).reshape(n_tasks, -1).sum(1) / n_filled).sum()
-        return loss, (q_tot.detach() * filled).sum() / n_filled.sum()
+            targets = td_targets(reward, terminated, filled, target_tot, self.gamma, self.td_lambda)
+        loss = masked_td_loss(q_tot, targets, filled, n_tasks)
+        return loss, (q_tot.detach() * filled).sum() / filled.sum()
 
     # -- logging -------------------------------------------------------------------------------
     def dump_logs(self) -> None:

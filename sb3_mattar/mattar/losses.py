@@ -1,0 +1,56 @@
+"""The value-decomposition losses as pure functions (no model state), so each is tested on its own."""
+
+from __future__ import annotations
+
+import torch as th
+
+
+def td_targets(
+    reward: th.Tensor,
+    terminated: th.Tensor,
+    filled: th.Tensor,
+    next_values: th.Tensor,
+    gamma: float,
+    td_lambda: float = 0.0,
+) -> th.Tensor:
+    """TD(lambda) targets of a batch of episodes (``td_lambda=0``: the 1-step targets).
+
+    ``G_t = r_t + gamma (1 - term_t) [(1 - lambda) V_{t+1} + lambda G_{t+1}]``, where ``G_{t+1}`` is
+    replaced by ``V_{t+1}`` after the last filled step of an episode: a truncated episode
+    bootstraps from the value of its last observation, a terminated one from nothing.
+
+    :param reward: ``[B, T]`` team rewards.
+    :param terminated: ``[B, T]`` 1 where the step ended the episode in a terminal state.
+    :param filled: ``[B, T]`` 1 on the steps of an episode, 0 on padding.
+    :param next_values: ``[B, T]`` target-network value of the next state, ``V_{t+1}``.
+    :param gamma: discount factor.
+    :param td_lambda: the lambda of TD(lambda), in [0, 1].
+    :return: ``[B, T]`` targets (meaningless on padding: mask with ``filled``).
+    """
+    not_done = 1.0 - terminated
+    if td_lambda == 0.0:
+        return reward + gamma * not_done * next_values
+    targets = th.empty_like(reward)
+    # G_T does not exist: the step after the last one always bootstraps from V
+    next_return = next_values[:, -1]
+    for t in range(reward.shape[1] - 1, -1, -1):
+        if t < reward.shape[1] - 1:
+            # continue the lambda-return only inside the episode
+            next_return = th.where(filled[:, t + 1] > 0, targets[:, t + 1], next_values[:, t])
+        targets[:, t] = reward[:, t] + gamma * not_done[:, t] * (
+            (1.0 - td_lambda) * next_values[:, t] + td_lambda * next_return
+        )
+    return targets
+
+
+def masked_td_loss(values: th.Tensor, targets: th.Tensor, filled: th.Tensor, n_tasks: int = 1) -> th.Tensor:
+    """Mean squared TD error over the filled steps of each task's part of the batch, summed over tasks.
+
+    :param values: ``[B, T]`` Q_tot of the taken actions.
+    :param targets: ``[B, T]`` TD targets (no gradient).
+    :param filled: ``[B, T]`` 1 on real steps.
+    :param n_tasks: the batch stacks ``n_tasks`` tasks in equal parts along B.
+    """
+    td = (values - targets) * filled
+    n_filled = filled.reshape(n_tasks, -1).sum(1)
+    return ((td**2).reshape(n_tasks, -1).sum(1) / n_filled).sum()
