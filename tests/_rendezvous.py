@@ -73,9 +73,9 @@ class Rendezvous(ParallelEnv):
         reward = 1.0 if success else 0.0
         obs = self._obs()
         infos = {a: {"is_success": success} if (success or truncated) else {} for a in self.agents}
-        rewards = {a: reward for a in self.agents}
-        terms = {a: success for a in self.agents}
-        truncs = {a: truncated for a in self.agents}
+        rewards = dict.fromkeys(self.agents, reward)
+        terms = dict.fromkeys(self.agents, success)
+        truncs = dict.fromkeys(self.agents, truncated)
         if success or truncated:
             self.agents = []
         return obs, rewards, terms, truncs, infos

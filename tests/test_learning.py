@@ -1,4 +1,4 @@
-"""MATTAR learns: Spread-2 reaches >= 0.8 evaluation success with a fixed seed (CI budget: a few minutes)."""
+"""MATTAR learns: Spread-2 with a short CI schedule, and a small sparse-reward task of our own at the defaults."""
 
 from __future__ import annotations
 
@@ -26,3 +26,27 @@ def test_spread_2_learns():
     print(f"success {untrained['success_rate']:.2f} -> {result['success_rate']:.2f}, length {result['mean_length']:.1f}")
     assert result["success_rate"] >= 0.8
     assert result["mean_length"] < untrained["mean_length"]
+
+
+def test_a_small_sparse_reward_task_of_our_own_is_learned_at_the_defaults():
+    """A 2-agent PettingZoo task the library has never seen (flat observations through TeamEnv's fallback,
+    reward 1 only when both agents meet on the goal, 30-step limit, random success ~2%): >= 0.9 greedy
+    success within 40k env steps at the default hyperparameters (one task: no task representation)."""
+    import warnings
+
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_mattar.common.team_env import TeamEnv
+    from tests._rendezvous import Rendezvous
+
+    def make() -> TeamEnv:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "declares no entity layout": the flat fallback is the point here
+            return TeamEnv(Rendezvous(), episode_limit=30)
+
+    model = MATTAR("PINPolicy", DummyVecEnv([make] * 8), use_task_rep=False, seed=0)
+    untrained = model.evaluate(DummyVecEnv([make] * 8), n_episodes=64, seed=123)
+    model.learn(40_000)
+    result = model.evaluate(DummyVecEnv([make] * 8), n_episodes=64, seed=123)
+    print(f"success {untrained['success_rate']:.2f} -> {result['success_rate']:.2f}")
+    assert result["success_rate"] >= 0.9
