@@ -4,7 +4,7 @@ from sb3_mattar import envs  # noqa: F401  (registers the mattar/ gymnasium ids)
 from sb3_mattar.common.layout import EntityGroup, EntityLayout, LayoutError
 from sb3_mattar.common.team_env import TaskContractError, TeamEnv
 from sb3_mattar.common.vec_env import TeamVecEnv, get_layout, make_team_vec_env
-from sb3_mattar.mattar import MATTAR, PINPolicy
+from sb3_mattar.mattar import MATTAR, MATTARCheckpointCallback, PINPolicy
 from sb3_mattar.mattar.representation import infer_task_representation
 from sb3_mattar.mattar.task_rep import TaskRepresentation, orthonormal_representations
 
@@ -16,6 +16,7 @@ __all__ = [
     "EntityLayout",
     "LayoutError",
     "MATTAR",
+    "MATTARCheckpointCallback",
     "PINPolicy",
     "TaskContractError",
     "TeamEnv",

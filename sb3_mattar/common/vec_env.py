@@ -158,6 +158,23 @@ class TeamVecEnv(VecEnv):
         self.action_space.seed(seeds[0])
         return seeds
 
+    # -- checkpoints ----------------------------------------------------------------------------
+    def get_state(self) -> dict[str, Any] | None:
+        """The running episodes of every copy as plain data (None if the family cannot save them)."""
+        core = self.core.get_state()
+        if core is None:
+            return None
+        seeds = [None if s is None else int(s) for s in self._seeds]
+        return {"core": core, "returns": self._returns.copy(), "lengths": self._lengths.copy(), "seeds": seeds}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue the running episodes :meth:`get_state` saved (same task and number of copies)."""
+        self.core.set_state(state["core"])
+        self._returns[:] = np.asarray(state["returns"])
+        self._lengths[:] = np.asarray(state["lengths"])
+        self._seeds = [None if s is None else int(s) for s in state["seeds"]]
+        self._mask = self.core.action_mask()
+
     # -- helpers --------------------------------------------------------------------------------
     def _observe(self) -> dict[str, np.ndarray]:
         self._mask = self.core.action_mask()

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -33,6 +33,9 @@ class BatchedTaskCore(ABC):
     n_actions: int
     episode_limit: int
     layout: EntityLayout
+    #: names of the numpy arrays that hold the copies' running episodes (saved by :meth:`get_state`);
+    #: None: this core cannot save its running episodes (a restored run starts new ones)
+    state_arrays: ClassVar[tuple[str, ...] | None] = None
 
     def __init__(self, n_envs: int = 1, task_id: str | None = None) -> None:
         if int(n_envs) < 1:
@@ -72,6 +75,44 @@ class BatchedTaskCore(ABC):
     @abstractmethod
     def _reset_one(self, i: int, rng: np.random.Generator, options: dict[str, Any]) -> None:
         """Draw the start of copy ``i``."""
+
+    # -- saving running episodes (checkpoints) ---------------------------------------------------
+    def get_state(self) -> dict[str, Any] | None:
+        """The running episodes of every copy and their random generators as plain data, or None if
+        this core cannot save them (``state_arrays`` is None)."""
+        if self.state_arrays is None:
+            return None
+        from sb3_mattar.common.serialization import generator_state
+
+        return {
+            "t": self.t.copy(),
+            "rngs": [generator_state(g) for g in self.rngs],
+            "arrays": {name: np.array(getattr(self, name)) for name in self.state_arrays},
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`get_state` returned (same task, same number of copies)."""
+        from sb3_mattar.common.serialization import generator_from_state
+
+        if self.state_arrays is None:
+            raise ValueError(f"{type(self).__name__} cannot restore running episodes")
+        arrays, rngs = state["arrays"], state["rngs"]
+        if sorted(arrays) != sorted(self.state_arrays) or len(rngs) != self.n_envs:
+            raise ValueError(
+                f"saved env state has arrays {sorted(arrays)} and {len(rngs)} copies; "
+                f"{type(self).__name__} has {sorted(self.state_arrays)} and {self.n_envs}"
+            )
+        for name in self.state_arrays:
+            target, value = getattr(self, name), np.asarray(arrays[name])
+            if value.shape != target.shape:
+                raise ValueError(f"saved env state {name!r} has shape {value.shape}, the env {target.shape}")
+            target[...] = value
+        self.t[...] = np.asarray(state["t"])
+        self.rngs = [generator_from_state(s) for s in rngs]
+        self._after_set_state()
+
+    def _after_set_state(self) -> None:  # noqa: B027  (a hook: most cores derive nothing)
+        """Recompute what derives from ``state_arrays`` (after :meth:`set_state`)."""
 
     @abstractmethod
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -113,6 +113,7 @@ class GridCore(BatchedTaskCore):
 
     pos_scale: ClassVar[float] = 20.0
     landmark_group: ClassVar[str] = "landmark"
+    state_arrays: ClassVar[tuple[str, ...] | None] = ("cells",)
     # hide landmarks that no agent sees from the state too (Navigation's goal)
     hide_unseen_in_state: ClassVar[bool] = False
 
@@ -160,6 +161,9 @@ class GridCore(BatchedTaskCore):
     def landmark_cells(self) -> np.ndarray:
         """Cells of the landmarks ``[B, L]`` (a view into ``cells``)."""
         return self.cells[:, self.n_agents :]
+
+    def _after_set_state(self) -> None:
+        self._update_pairs()
 
     def _update_pairs(self) -> None:
         """Index every (agent, seen entity) pair, ``[B, N, N-1+L]``; call whenever ``cells`` change."""

@@ -55,6 +55,7 @@ class MPESpreadCore(BatchedTaskCore):
     agent_size: ClassVar[float] = 0.15
     sensitivity: ClassVar[float] = 5.0
     mass: ClassVar[float] = 1.0
+    state_arrays: ClassVar[tuple[str, ...] | None] = ("pos", "vel", "landmarks")
 
     def __init__(
         self,

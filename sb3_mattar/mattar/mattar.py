@@ -7,7 +7,6 @@ import io
 import pathlib
 import sys
 import time
-import warnings
 from collections import deque
 from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
@@ -17,7 +16,6 @@ import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
@@ -25,6 +23,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_mattar.common.layout import EntityLayout, LayoutError
 from sb3_mattar.common.utils import make_task_vec_env, task_episode_limit, task_id_of, task_layout
 from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches
+from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buffers, save_checkpoint
 from sb3_mattar.mattar.losses import masked_td_loss, td_targets
 from sb3_mattar.mattar.policies import _MASKED, PINPolicy
 from sb3_mattar.mattar.representation import RepresentationMixin
@@ -260,6 +259,8 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         self._gradient_step_debt = 0.0
         self._rollout_index = 0
         self._runners: dict[str, TaskRunner] = {}
+        # what save_checkpoint(extra=...) stored, after load_checkpoint
+        self.checkpoint_extra: dict[str, Any] | None = None
 
         if env is not None:
             extra = list(sources or [])
@@ -479,10 +480,11 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         try:
             while self.num_timesteps < total_timesteps:
                 runner = runners[self._rollout_index % len(runners)]
-                self._rollout_index += 1
                 n_episodes = self._collect_rollout(runner, callback)
                 if n_episodes is None:
                     break
+                # counted once complete: at a rollout start every counter describes finished work (checkpoints)
+                self._rollout_index += 1
                 self._after_episodes(n_episodes, runner)
                 if log_interval and self._rollout_index % log_interval == 0:
                     self.dump_logs()
@@ -885,7 +887,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
                 runner.vec_env.seed(self.seed + 1000 * k)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_runners", "_rng", "_source_data", "explainer"]
+        return [*super()._excluded_save_params(), "_runners", "_rng", "_source_data", "explainer", "checkpoint_extra"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "policy.optimizer"]
@@ -914,27 +916,71 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             model.set_env(env)
         return model
 
+    # -- buffers and checkpoints ------------------------------------------------------------------
+    @property
+    def replay_buffer(self) -> dict[str, EpisodeBuffer] | None:
+        """Training task id -> its episode buffer (None without training tasks).
+
+        SB3's ``CheckpointCallback(save_replay_buffer=True)`` looks for this attribute, then calls
+        :meth:`save_replay_buffer`.
+        """
+        return {task_id: runner.buffer for task_id, runner in self._runners.items()} or None
+
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """Save every training task's episode buffer (one pickle: task id -> arrays, position)."""
-        payload = {k: {"data": r.buffer.data, "pos": r.buffer.pos, "full": r.buffer.full} for k, r in self._runners.items()}
-        save_to_pkl(path, payload, self.verbose)
+        """Save every training task's finished episodes: one zip of JSON metadata and ``.npy`` arrays (no pickle).
+
+        A path is written atomically (a temporary file in the same folder, then ``os.replace``).
+        """
+        save_buffers(self, path)
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """Load buffers saved by :meth:`save_replay_buffer` into the training tasks with the same ids."""
-        payload = load_from_pkl(path, self.verbose)
-        for task_id, saved in payload.items():
-            if task_id not in self._runners:
-                warnings.warn(f"replay buffer of task {task_id!r} skipped: it is not a training task of this model")
-                continue
-            buffer = self._runners[task_id].buffer
-            for key, arr in saved["data"].items():
-                if buffer.data[key].shape != arr.shape:
-                    raise ValueError(
-                        f"replay buffer of task {task_id!r}: {key} has shape {arr.shape}, "
-                        f"this model's buffer {buffer.data[key].shape}"
-                    )
-                buffer.data[key][...] = arr
-            buffer.pos, buffer.full = saved["pos"], saved["full"]
+        """Load buffers saved by :meth:`save_replay_buffer` into the training tasks with the same ids.
+
+        Nothing is unpickled. The metadata is checked first (layout, episode limit, position within
+        the saved size, the ``full`` flag, array shapes and dtypes, actions in range, finite values);
+        a task id the model does not train on is skipped with a warning. With a different
+        ``buffer_size`` the most recent episodes that fit are kept.
+
+        :raise CheckpointError: (a ValueError) naming the task and field that does not fit.
+        """
+        load_buffers(self, path)
+
+    def save_checkpoint(self, path: str | pathlib.Path, extra: dict[str, Any] | None = None) -> pathlib.Path:
+        """Save a checkpoint that :meth:`load_checkpoint` resumes exactly: the model (as :meth:`save`), every
+        training task's episode buffer and running episodes, the counters, episode statistics and random states.
+
+        The file is written to a temporary name in the same folder and moved into place atomically.
+        Called between rollouts (as :class:`~sb3_mattar.mattar.checkpoint.MATTARCheckpointCallback`
+        does), resuming repeats the uninterrupted run step for step on our batched task families;
+        envs that cannot save their state (DummyVecEnv of PettingZoo envs, SMAX) start new episodes.
+        See :mod:`sb3_mattar.mattar.checkpoint` for the contents.
+
+        :param path: the file (``.zip`` added when it has no suffix).
+        :param extra: JSON-able data of the caller's, given back as ``model.checkpoint_extra`` on loading.
+        :return: the path written.
+        """
+        return save_checkpoint(self, path, extra)
+
+    @classmethod
+    def load_checkpoint(
+        cls: type[SelfMATTAR],
+        path: str | pathlib.Path,
+        env: Any = None,
+        device: th.device | str = "auto",
+        **kwargs: Any,
+    ) -> SelfMATTAR:
+        """Load a :meth:`save_checkpoint` file ready to go on training.
+
+        Continue a run of ``total`` steps with
+        ``model.learn(total - model.num_timesteps, reset_num_timesteps=False)``.
+
+        :param path: the checkpoint file.
+        :param env: the training tasks, in the checkpoint's order or any order (default: rebuilt from
+            their ids, which works for ``mattar/`` and other registered gymnasium ids).
+        :param device: torch device.
+        :param kwargs: passed on to :meth:`load`.
+        """
+        return load_checkpoint(cls, path, env=env, device=device, **kwargs)
 
 
 def _with_terminal_obs(

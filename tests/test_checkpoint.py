@@ -1,0 +1,226 @@
+"""Checkpoints: a run stopped and resumed from a checkpoint repeats the uninterrupted run exactly."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import zipfile
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import CheckpointCallback
+
+from sb3_mattar import MATTAR, MATTARCheckpointCallback
+from sb3_mattar.mattar.checkpoint import CheckpointError
+from tests._settings import FAST
+
+TASKS = ["mattar/Spread-2-v0", "mattar/Spread-3-v0"]
+# phase 1 kept tiny; two tasks so that the paused task's envs sit mid-episode at a checkpoint
+SETTINGS = {**FAST, "repr_steps": 100, "repr_updates": 3, "exploration_steps": 600}
+
+
+def new_model(**kwargs) -> MATTAR:
+    return MATTAR("PINPolicy", TASKS, **{**SETTINGS, **kwargs})
+
+
+def assert_same_run(a: MATTAR, b: MATTAR) -> None:
+    """Counters, epsilon, buffers, running episodes, parameters, optimizer and random state all equal."""
+    for name in ("num_timesteps", "_n_updates", "_episode_num", "_episodes_since_target_update", "_rollout_index"):
+        assert getattr(a, name) == getattr(b, name), name
+    assert a._gradient_step_debt == b._gradient_step_debt
+    assert a.exploration_rate == b.exploration_rate
+    assert list(a._runners) == list(b._runners)
+    for task_id, ra in a._runners.items():
+        rb = b._runners[task_id]
+        assert (ra.buffer.pos, ra.buffer.full, ra.n_episodes) == (rb.buffer.pos, rb.buffer.full, rb.n_episodes)
+        for key in ra.buffer.data:
+            np.testing.assert_array_equal(ra.buffer.data[key], rb.buffer.data[key], err_msg=key)
+        np.testing.assert_array_equal(ra.buffer.step_in_episode, rb.buffer.step_in_episode)
+        assert list(ra.ep_rewards) == list(rb.ep_rewards)
+    sa, sb = a.policy.state_dict(), b.policy.state_dict()
+    assert all(th.equal(sa[k], sb[k]) for k in sa)
+    assert a._rng.bit_generator.state == b._rng.bit_generator.state
+    assert [(e["r"], e["l"]) for e in a.ep_info_buffer] == [(e["r"], e["l"]) for e in b.ep_info_buffer]
+
+
+def stochastic_actions(model: MATTAR, task_id: str, steps: int = 5) -> np.ndarray:
+    env = model.get_task_env(task_id)
+    obs, state, out = model._runners[task_id].last_obs, None, []
+    for _ in range(steps):
+        actions, state = model.predict(obs, state, deterministic=False, task_id=task_id)
+        out.append(actions)
+        obs, *_ = env.step(actions)
+    return np.stack(out)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted():
+    model = new_model()
+    model.learn(800)
+    return model
+
+
+def test_resumed_run_equals_uninterrupted(uninterrupted, tmp_path):
+    path = tmp_path / "ckpt.zip"
+    first = new_model()
+    checkpoint = MATTARCheckpointCallback(path, save_freq=10**9)  # only the save at the end of learn()
+    first.learn(400, callback=checkpoint)
+    assert checkpoint.n_saves == 1 and path.exists()
+    resumed = MATTAR.load_checkpoint(path)  # tasks rebuilt from their ids
+    assert_same_run(first, resumed)
+    # envs of the paused task are mid-episode: running episodes, GRU states and env states come back
+    for task_id, runner in first._runners.items():
+        for key, value in runner.last_obs.items():
+            np.testing.assert_array_equal(value, resumed._runners[task_id].last_obs[key])
+        assert th.equal(runner.hidden, resumed._runners[task_id].hidden)
+    assert any(r.buffer.step_in_episode.any() for r in first._runners.values())
+    resumed.learn(800 - resumed.num_timesteps, reset_num_timesteps=False)
+    assert_same_run(uninterrupted, resumed)
+    # the same stochastic actions from here on (model generator, envs and GRU states)
+    a, b = stochastic_actions(uninterrupted, TASKS[1]), stochastic_actions(resumed, TASKS[1])
+    np.testing.assert_array_equal(a, b)
+
+
+def test_callback_saves_on_schedule_at_rollout_starts(tmp_path):
+    path = tmp_path / "run" / "ckpt"
+    saved_at = []
+    model = new_model(use_task_rep=False)
+
+    class Spy(MATTARCheckpointCallback):
+        def save(self):
+            out = super().save()
+            saved_at.append(self.model.num_timesteps)
+            # a rollout start: the finished rollouts' updates are done, no rollout is half-counted
+            return out
+
+    model.learn(600, callback=Spy(path, save_freq=150, save_on_training_end=False, extra=lambda: {"n": len(saved_at)}))
+    assert len(saved_at) >= 3
+    assert all(later - earlier >= 150 for earlier, later in zip(saved_at, saved_at[1:], strict=False))
+    assert (tmp_path / "run" / "ckpt.zip").exists()
+    assert not [f for f in os.listdir(tmp_path / "run") if ".tmp-" in f]
+    loaded = MATTAR.load_checkpoint(path)
+    assert loaded.num_timesteps == saved_at[-1]
+    assert loaded.checkpoint_extra == {"n": len(saved_at) - 1}
+
+
+def test_time_schedule(tmp_path):
+    model = new_model(use_task_rep=False)
+    callback = MATTARCheckpointCallback(tmp_path / "c.zip", save_interval_s=1e-9, save_on_training_end=False)
+    model.learn(200, callback=callback)
+    assert callback.n_saves >= 2
+
+
+def test_callback_rejects_bad_schedule(tmp_path):
+    with pytest.raises(ValueError, match="save_freq must be an int >= 1"):
+        MATTARCheckpointCallback(tmp_path / "c.zip", save_freq=0)
+    with pytest.raises(ValueError, match="save_interval_s must be > 0"):
+        MATTARCheckpointCallback(tmp_path / "c.zip", save_interval_s=-1.0)
+
+
+def test_checkpoint_is_a_model_and_a_model_is_no_checkpoint(tmp_path):
+    model = new_model(use_task_rep=False)
+    model.learn(100)
+    path = model.save_checkpoint(tmp_path / "c")
+    assert path.name == "c.zip"
+    assert MATTAR.load(path).num_timesteps == model.num_timesteps
+    model.save(tmp_path / "model.zip")
+    with pytest.raises(CheckpointError, match="saved model without run state"):
+        MATTAR.load_checkpoint(tmp_path / "model.zip")
+    # the run state holds no pickle: JSON and .npy members only
+    with zipfile.ZipFile(path) as archive:
+        members = [n for n in archive.namelist() if n.startswith("mattar/")]
+    assert members and all(n.endswith((".json", ".npy")) for n in members)
+
+
+def test_resume_needs_the_same_tasks(tmp_path):
+    model = new_model(use_task_rep=False)
+    model.learn(100)
+    path = model.save_checkpoint(tmp_path / "c.zip")
+    with pytest.raises(CheckpointError, match="trains on tasks"):
+        MATTAR.load_checkpoint(path, env=["mattar/Spread-2-v0"])
+    # the same tasks in another order: the checkpoint's round-robin order is kept
+    resumed = MATTAR.load_checkpoint(path, env=list(reversed(TASKS)))
+    assert resumed.training_task_ids == TASKS
+
+
+def test_envs_without_state_restart_their_episodes(tmp_path):
+    from tests.conftest import make_mock_vec_env
+
+    model = MATTAR("PINPolicy", make_mock_vec_env(n_envs=2), **{**SETTINGS, "use_task_rep": False})
+    model.learn(150)
+    path = model.save_checkpoint(tmp_path / "c.zip")
+    resumed = MATTAR.load_checkpoint(path, env=make_mock_vec_env(n_envs=2))
+    runner = resumed._runners[model.training_task_ids[0]]
+    assert runner.last_obs is None  # a DummyVecEnv cannot save its envs: new episodes start
+    buffer = model.get_task_buffer(model.training_task_ids[0])
+    np.testing.assert_array_equal(runner.buffer.data["obs"], buffer.data["obs"])
+    assert (resumed.num_timesteps, resumed._n_updates) == (model.num_timesteps, model._n_updates)
+    resumed.learn(100, reset_num_timesteps=False)
+    assert resumed.num_timesteps >= model.num_timesteps + 100
+
+
+def test_sb3_checkpoint_callback_saves_the_buffers(tmp_path):
+    model = new_model(use_task_rep=False)
+    callback = CheckpointCallback(save_freq=100, save_path=str(tmp_path), name_prefix="m", save_replay_buffer=True)
+    model.learn(300, callback=callback)
+    buffers = sorted(f for f in os.listdir(tmp_path) if f.startswith("m_replay_buffer_"))
+    assert buffers, os.listdir(tmp_path)
+    fresh = new_model(use_task_rep=False)
+    fresh.load_replay_buffer(tmp_path / buffers[-1])
+    assert all(len(fresh.get_task_buffer(t)) > 0 for t in TASKS)
+
+
+_CHILD = textwrap.dedent(
+    """
+    import os, sys, time
+    import torch as th
+    from stable_baselines3.common.callbacks import BaseCallback
+    from sb3_mattar import MATTAR, MATTARCheckpointCallback
+
+    th.set_num_threads(1)
+    ckpt, marker, settings = sys.argv[1], sys.argv[2], eval(sys.argv[3])
+
+    class HangAfterCheckpoint(BaseCallback):
+        # once a checkpoint exists and training went on past it, tell the parent and wait to be killed
+        def _on_step(self):
+            if os.path.exists(ckpt) and self.model.num_timesteps >= 250:
+                open(marker, "w").close()
+                time.sleep(60)
+            return True
+
+    model = MATTAR("PINPolicy", settings.pop("tasks"), **settings)
+    model.learn(400, callback=[MATTARCheckpointCallback(ckpt, save_freq=100), HangAfterCheckpoint()])
+    """
+)
+
+
+def test_resume_after_sigkill(tmp_path):
+    ckpt, marker = tmp_path / "ckpt.zip", tmp_path / "killed-here"
+    settings = {**SETTINGS, "use_task_rep": False}
+    args = [sys.executable, "-c", _CHILD, str(ckpt), str(marker), repr({**settings, "tasks": TASKS})]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join([os.getcwd(), *sys.path])}
+    child = subprocess.Popen(args, env=env, stderr=subprocess.PIPE)
+    try:
+        # the uninterrupted run, while the child starts
+        reference = MATTAR("PINPolicy", TASKS, **settings)
+        reference.learn(400)
+        deadline = time.monotonic() + 120
+        while not marker.exists():
+            assert child.poll() is None, child.stderr.read().decode()
+            assert time.monotonic() < deadline, "the child never reached its checkpoint"
+            time.sleep(0.05)
+        os.kill(child.pid, signal.SIGKILL)
+    finally:
+        child.wait()
+    assert child.returncode == -signal.SIGKILL
+    resumed = MATTAR.load_checkpoint(ckpt)
+    assert 100 <= resumed.num_timesteps < 400
+    resumed.learn(400 - resumed.num_timesteps, reset_num_timesteps=False)
+    assert reference._n_updates > 0
+    assert_same_run(reference, resumed)
+    assert [len(resumed.get_task_buffer(t)) for t in TASKS] == [len(reference.get_task_buffer(t)) for t in TASKS]
