@@ -93,7 +93,10 @@ def read_tree(archive: zipfile.ZipFile, prefix: str) -> Any:
         if name not in names:
             raise ValueError(f"the archive lacks {name!r}, which {prefix}.json refers to")
         with archive.open(name) as f:
-            return np.lib.format.read_array(f, allow_pickle=False)
+            try:
+                return np.lib.format.read_array(f, allow_pickle=False)
+            except ValueError as e:  # an object array (a pickle inside), a bad header
+                raise ValueError(f"{name} is not a plain numeric array: {e}") from e
 
     return join_arrays(plain, array)
 
@@ -176,3 +179,130 @@ def set_global_rng_states(states: dict[str, Any]) -> None:
     cuda = states.get("torch_cuda")
     if cuda and th.cuda.is_available() and len(cuda) == th.cuda.device_count():
         th.cuda.set_rng_state_all([th.as_tensor(np.asarray(s, dtype=np.uint8)) for s in cuda])
+
+
+# -- keyword arguments with classes (policy_kwargs, ...) ------------------------------------------
+CLASS_KEY = "__class__"
+TUPLE_KEY = "__tuple__"
+
+
+def class_path(cls: type) -> str:
+    """``"module:qualname"`` of a class."""
+    return f"{cls.__module__}:{cls.__qualname__}"
+
+
+def resolve_class(path: str, bases: tuple[type, ...], where: str) -> type:
+    """The class ``"module:qualname"`` names, if its module is already imported and it subclasses one of ``bases``.
+
+    Nothing is imported (importing a module a file names could run code), and only classes of the
+    expected kinds are returned, so a crafted file cannot name an arbitrary callable.
+    """
+    import sys
+
+    module_name, _, qualname = str(path).partition(":")
+    module = sys.modules.get(module_name)
+    obj: Any = module
+    for part in qualname.split(".") if module is not None and qualname else ():
+        obj = getattr(obj, part, None)
+    if not (isinstance(obj, type) and issubclass(obj, bases)):
+        kinds = " or ".join(b.__name__ for b in bases)
+        why = "its module is not imported" if module is None else f"it is not a {kinds} subclass"
+        raise ValueError(
+            f"{where}: cannot use class {path!r} ({why}); import it before loading, or pass the object in "
+            "custom_objects / as a keyword argument"
+        )
+    return obj
+
+
+def to_plain(value: Any, where: str) -> Any:
+    """Keyword arguments as JSON: classes as ``{"__class__": "module:qualname"}``, tuples kept as tuples.
+
+    :raise TypeError: for values that are not plain data or classes (instances, functions, ...).
+    """
+    if isinstance(value, type):
+        return {CLASS_KEY: class_path(value)}
+    if isinstance(value, np.generic):
+        return value.item()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, tuple):
+        return {TUPLE_KEY: [to_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]}
+    if isinstance(value, list):
+        return [to_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, dict) and all(isinstance(k, str) for k in value):
+        if {CLASS_KEY, TUPLE_KEY} & set(value):
+            raise TypeError(f"{where} uses a reserved key ({CLASS_KEY!r} or {TUPLE_KEY!r})")
+        return {k: to_plain(v, f"{where}[{k!r}]") for k, v in value.items()}
+    raise TypeError(f"{where} is a {type(value).__name__}, which is not plain data (JSON values, tuples, classes)")
+
+
+def from_plain(value: Any, where: str, bases: tuple[type, ...] = ()) -> Any:
+    """The inverse of :func:`to_plain`; classes must subclass one of ``bases`` (see :func:`resolve_class`)."""
+    if isinstance(value, list):
+        return [from_plain(v, f"{where}[{i}]", bases) for i, v in enumerate(value)]
+    if isinstance(value, dict):
+        if set(value) == {CLASS_KEY}:
+            if not bases:
+                raise ValueError(f"{where} names a class ({value[CLASS_KEY]!r}), which is not allowed here")
+            return resolve_class(value[CLASS_KEY], bases, where)
+        if set(value) == {TUPLE_KEY}:
+            return tuple(from_plain(v, f"{where}[{i}]", bases) for i, v in enumerate(value[TUPLE_KEY]))
+        if ":serialized:" in value:
+            raise ValueError(f"{where} holds a pickle, which is never loaded here")
+        return {k: from_plain(v, f"{where}[{k!r}]", bases) for k, v in value.items()}
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise ValueError(f"{where}: unexpected value of type {type(value).__name__}")
+
+
+# -- gymnasium spaces ------------------------------------------------------------------------------
+def space_to_plain(space: Any) -> dict[str, Any]:
+    """A Box / Discrete / MultiDiscrete / MultiBinary / Dict space as JSON data."""
+    from gymnasium import spaces
+
+    if isinstance(space, spaces.Dict):
+        return {"type": "Dict", "spaces": {k: space_to_plain(s) for k, s in space.spaces.items()}}
+    if isinstance(space, spaces.Box):
+        return {
+            "type": "Box",
+            "low": space.low.tolist(),
+            "high": space.high.tolist(),
+            "shape": list(space.shape),
+            "dtype": str(space.dtype),
+        }
+    if isinstance(space, spaces.Discrete):
+        return {"type": "Discrete", "n": int(space.n), "start": int(space.start)}
+    if isinstance(space, spaces.MultiDiscrete):
+        return {"type": "MultiDiscrete", "nvec": space.nvec.tolist(), "dtype": str(space.dtype)}
+    if isinstance(space, spaces.MultiBinary):
+        return {"type": "MultiBinary", "n": np.asarray(space.n).tolist()}
+    raise TypeError(f"cannot save a {type(space).__name__} space as plain data")
+
+
+_SPACE_DTYPES = ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "bool")
+
+
+def space_from_plain(data: Any, where: str = "space") -> Any:
+    """The inverse of :func:`space_to_plain` (numeric dtypes only)."""
+    from gymnasium import spaces
+
+    if not isinstance(data, dict) or "type" not in data:
+        raise ValueError(f"{where}: expected a saved space, got {type(data).__name__}")
+    kind = data["type"]
+    dtype = data.get("dtype", "int64")
+    if dtype not in _SPACE_DTYPES:
+        raise ValueError(f"{where}: dtype {dtype!r} is not one of {_SPACE_DTYPES}")
+    if kind == "Dict":
+        return spaces.Dict({str(k): space_from_plain(v, f"{where}[{k!r}]") for k, v in data["spaces"].items()})
+    if kind == "Box":
+        shape = tuple(int(x) for x in data["shape"])
+        low, high = np.asarray(data["low"], dtype=dtype), np.asarray(data["high"], dtype=dtype)
+        return spaces.Box(low.reshape(shape), high.reshape(shape), shape, np.dtype(dtype))
+    if kind == "Discrete":
+        return spaces.Discrete(int(data["n"]), start=int(data.get("start", 0)))
+    if kind == "MultiDiscrete":
+        return spaces.MultiDiscrete(np.asarray(data["nvec"], dtype=np.int64), dtype=np.dtype(dtype))
+    if kind == "MultiBinary":
+        n = data["n"]
+        return spaces.MultiBinary([int(x) for x in n] if isinstance(n, list) else int(n))
+    raise ValueError(f"{where}: unknown space type {kind!r}")

@@ -2,6 +2,7 @@ from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer
 from sb3_mattar.mattar.checkpoint import CheckpointError, MATTARCheckpointCallback
 from sb3_mattar.mattar.mattar import MATTAR, TaskInfo
 from sb3_mattar.mattar.policies import PINPolicy
+from sb3_mattar.mattar.saving import UnsafeModelFileError
 from sb3_mattar.mattar.task_rep import TaskRepresentation, orthonormal_representations
 
 __all__ = [
@@ -13,5 +14,6 @@ __all__ = [
     "PINPolicy",
     "TaskInfo",
     "TaskRepresentation",
+    "UnsafeModelFileError",
     "orthonormal_representations",
 ]

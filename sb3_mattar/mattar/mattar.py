@@ -8,7 +8,7 @@ import pathlib
 import sys
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -16,6 +16,7 @@ import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import save_to_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
@@ -27,6 +28,7 @@ from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buf
 from sb3_mattar.mattar.losses import masked_td_loss, td_targets
 from sb3_mattar.mattar.policies import _MASKED, PINPolicy
 from sb3_mattar.mattar.representation import RepresentationMixin
+from sb3_mattar.mattar.saving import PLAIN_KEY, encode_save_data, safe_load_arguments
 from sb3_mattar.mattar.task_rep import orthonormal_representations
 
 SelfMATTAR = TypeVar("SelfMATTAR", bound="MATTAR")
@@ -52,6 +54,38 @@ class TaskInfo:
     z: np.ndarray
     is_source: bool
     episode_limit: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON data (what a saved model holds)."""
+        return {
+            "task_id": self.task_id,
+            "layout": self.layout.to_dict(),
+            "z": np.asarray(self.z, dtype=np.float32).tolist(),
+            "is_source": bool(self.is_source),
+            "episode_limit": None if self.episode_limit is None else int(self.episode_limit),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Any, where: str = "task") -> TaskInfo:
+        """The inverse of :meth:`to_dict`, checked: a ValueError names ``where`` and the field."""
+        if not isinstance(data, dict) or not {"task_id", "layout", "z", "is_source"} <= set(data):
+            raise ValueError(f"{where} must be an object with task_id, layout, z and is_source, got {data!r:.200}")
+        try:
+            layout = EntityLayout.from_dict(data["layout"])
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}.layout is not a valid entity layout: {e}") from e
+        z = data["z"]
+        if not isinstance(z, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in z):
+            raise ValueError(f"{where}.z must be a list of numbers")
+        z = np.asarray(z, dtype=np.float32)
+        if not np.isfinite(z).all():
+            raise ValueError(f"{where}.z holds NaN or infinite values")
+        limit = data.get("episode_limit")
+        if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
+            raise ValueError(f"{where}.episode_limit must be an int >= 1 or null, got {limit!r}")
+        if not isinstance(data["is_source"], bool) or not isinstance(data["task_id"], str):
+            raise ValueError(f"{where}: task_id must be a string and is_source a bool")
+        return cls(data["task_id"], layout, z, data["is_source"], limit)
 
 
 class TaskRunner:
@@ -889,6 +923,28 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_runners", "_rng", "_source_data", "explainer", "checkpoint_extra"]
 
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """Save the model in SB3's zip format; this package's fields are plain JSON data (no pickle).
+
+        SB3's own non-JSON fields are written SB3's way (so its tools read the file) and as plain
+        twins, from which :meth:`load` rebuilds them without unpickling; see
+        :mod:`sb3_mattar.mattar.saving`.
+
+        :param path: file or file-like object.
+        :param exclude: attributes not to save, besides the default ones.
+        :param include: attributes to save even though they are excluded by default.
+        """
+        excluded = (set(exclude or ()) | set(self._excluded_save_params())) - set(include or ())
+        state_dicts, torch_variables = self._get_torch_save_params()
+        excluded |= {name.split(".")[0] for name in state_dicts + torch_variables}
+        data = encode_save_data(self, {k: v for k, v in self.__dict__.items() if k not in excluded})
+        save_to_zip_file(path, data=data, params=self.get_parameters(), pytorch_variables={})
+
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "policy.optimizer"]
         if self.explainer is not None:
@@ -904,12 +960,36 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
         force_reset: bool = True,
+        allow_pickle: bool = False,
         **kwargs: Any,
     ) -> SelfMATTAR:
-        """Load a model; ``env`` (one task or a list, any team size of the family) makes it trainable again."""
+        """Load a model without unpickling anything; ``env`` (one task or a list, any team size of the
+        family) makes it trainable again.
+
+        SB3's loader unpickles every field it could not store as JSON (``policy_class``, the spaces,
+        ``lr_schedule``, and ``learning_rate`` / ``policy_kwargs`` when they hold functions or
+        classes), so a crafted file could run code. Here those fields are rebuilt from the plain
+        data this package saves beside them and passed to SB3 as ``custom_objects``; a file with
+        any other pickled field is refused (:class:`~sb3_mattar.mattar.saving.UnsafeModelFileError`,
+        naming the fields) unless ``custom_objects`` gives their values or ``allow_pickle=True``
+        says the file is trusted. Weights are read with ``torch.load(weights_only=True)``. Files
+        saved before this format pickled the task registry: they load only with ``allow_pickle=True``
+        (save them again to convert them). The loaded hyperparameters are validated.
+
+        :param path: the model file (or a file-like object).
+        :param env: the training tasks to train on further (None: prediction, evaluation, adapt).
+        :param device: torch device.
+        :param custom_objects: values that replace fields of the file (never unpickled).
+        :param print_system_info: print the saving and current systems' versions.
+        :param force_reset: unused (a loaded model always starts new episodes).
+        :param allow_pickle: unpickle the fields that have no plain form; only for files you trust.
+        :param kwargs: attributes to set on the loaded model (as SB3's ``load``).
+        """
+        safe_objects = safe_load_arguments(cls, path, custom_objects, allow_pickle, kwargs)
         model = super().load(
-            path, env=None, device=device, custom_objects=custom_objects, print_system_info=print_system_info, **kwargs
+            path, env=None, device=device, custom_objects=safe_objects, print_system_info=print_system_info, **kwargs
         )
+        model.__dict__.pop(PLAIN_KEY, None)
         model._runners = {}
         model._source_data = {}
         if env is not None:
