@@ -10,9 +10,18 @@ The reward is the team reward (a float), ``terminated`` and ``truncated`` stay a
 is not a terminal state) and ``info["is_success"]`` is set on the step that ends the episode.
 
 TeamEnv checks the task contract and raises :class:`TaskContractError` with what was expected and
-what was found: agents with different rewards, no ``state()``, agents that leave mid-episode
-without action masks, observation or state widths that do not match the entity layout, and
-actions outside the action mask.
+what was found: agents with different rewards or a rewards dict that leaves out an agent that
+acted, no ``state()`` or one that returns None, agents that leave mid-episode without action
+masks, agents missing from ``possible_agents``, observation or state widths that do not match
+the entity layout, action masks with values other than 0 / 1 or with no available action for an
+agent, and actions outside the action mask. NaN or infinite observations, states and rewards
+raise :class:`~sb3_mattar.common.validation.NonFiniteError`. Every message names the agent and
+the step.
+
+What only a step can show is checked at the first step that shows it: the rewards (equal for
+every agent, finite) exist once the env steps, so ``MATTAR(...)`` accepts a task whose agents get
+different rewards and ``learn()`` stops at its first step with the error (building the model
+does not step the env, which would consume its random stream).
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from sb3_mattar.common.layout import EntityLayout
+from sb3_mattar.common.validation import NonFiniteError, check_finite_array, check_mask
 
 REWARD_TOLERANCE = 1e-6
 
@@ -84,9 +94,7 @@ class TeamEnv(gym.Env):
         self.invalid_action = invalid_action
         for attr in ("possible_agents", "reset", "step", "action_space", "observation_space"):
             if not hasattr(parallel_env, attr):
-                raise TypeError(
-                    f"TeamEnv needs a PettingZoo ParallelEnv (with {attr!r}), got {type(parallel_env).__name__}"
-                )
+                raise TypeError(f"TeamEnv needs a PettingZoo ParallelEnv (with {attr!r}), got {type(parallel_env).__name__}")
         self.parallel_env = parallel_env
         self.possible_agents = list(parallel_env.possible_agents)
         self.n_agents = len(self.possible_agents)
@@ -106,6 +114,7 @@ class TeamEnv(gym.Env):
         self._core = parallel_env.core if isinstance(parallel_env, BatchedParallelEnv) else None
         self._mask: np.ndarray = np.ones((self.n_agents, self.n_actions), dtype=np.int8)
         self._agent_range = np.arange(self.n_agents)
+        self._agent_index = {agent: i for i, agent in enumerate(self.possible_agents)}
         self._t = 0
         self._live: list[str] = []
         self._has_masks = False
@@ -191,6 +200,7 @@ class TeamEnv(gym.Env):
             return self._core_obs(), {}
         obs, infos = self.parallel_env.reset(seed=seed, options=options)
         self._live = list(self.parallel_env.agents)
+        self._check_agents(self._live, "the env's agents at reset")
         self._has_masks = self._detect_masks(obs, infos)
         self._check_vanished(self._live, first=True)
         return self._team_obs(obs, infos), {}
@@ -206,6 +216,7 @@ class TeamEnv(gym.Env):
         )
         reward = self._team_reward(rewards)
         live = list(self.parallel_env.agents)
+        self._check_agents(live, f"the env's agents after step {self._t}")
         ended = not live or all(terminations.get(a, False) or truncations.get(a, False) for a in stepped)
         terminated = ended and all(terminations.get(a, False) for a in stepped)
         truncated = ended and not terminated
@@ -245,7 +256,21 @@ class TeamEnv(gym.Env):
 
     # -- generic path ---------------------------------------------------------------------------
     def _index(self, agent: str) -> int:
-        return self.possible_agents.index(agent)
+        try:
+            return self._agent_index[agent]
+        except KeyError:
+            raise TaskContractError(
+                f"agent {agent!r} is not one of the env's possible_agents {self.possible_agents} (step {self._t}): "
+                "every agent that acts must be listed in possible_agents"
+            ) from None
+
+    def _check_agents(self, agents: Any, what: str) -> None:
+        unknown = [a for a in agents if a not in self._agent_index]
+        if unknown:
+            raise TaskContractError(
+                f"{what} names agents {unknown} that are not in possible_agents {self.possible_agents} "
+                f"(step {self._t}): every agent must be listed in possible_agents"
+            )
 
     def _call_state(self) -> np.ndarray:
         try:
@@ -255,6 +280,11 @@ class TeamEnv(gym.Env):
                 f"{type(self.parallel_env).__name__}.state() failed ({type(err).__name__}: {err}); TeamEnv needs the "
                 "global state of the task"
             ) from err
+        if state is None:
+            raise TaskContractError(
+                f"{type(self.parallel_env).__name__}.state() returned None (step {getattr(self, '_t', 0)}); TeamEnv "
+                "needs the global state of the task as a flat array"
+            )
         return np.asarray(state, dtype=np.float32).reshape(-1)
 
     def _detect_masks(self, obs: dict[str, Any], infos: dict[str, Any]) -> bool:
@@ -306,17 +336,44 @@ class TeamEnv(gym.Env):
                     f"observation of agent {agent!r} has width {o.size} but the entity layout declares {layout.obs_dim}"
                 )
             team[i] = o
-            mask[i] = 1 if agent_mask is None else np.asarray(agent_mask).reshape(-1)
+            if agent_mask is None:
+                mask[i] = 1
+            else:
+                agent_mask = np.asarray(agent_mask).reshape(-1)
+                if agent_mask.size != self.n_actions:
+                    raise TaskContractError(
+                        f"action mask of agent {agent!r} has {agent_mask.size} entries at step {self._t}, expected "
+                        f"{self.n_actions} (one per action)"
+                    )
+                mask[i] = agent_mask
         state = self._call_state()
         if state.size != layout.state_dim:
             raise TaskContractError(f"state has width {state.size} but the entity layout declares {layout.state_dim}")
+        when = "at reset" if self._t == 0 else f"at step {self._t}"
+        check_finite_array(team, f"{self._name()}: observation {when}", agent_axis=0, agents=self.possible_agents)
+        check_finite_array(state, f"{self._name()}: state {when}")
+        if self._has_masks:
+            check_mask(mask, f"{self._name()}: action mask {when}", self.possible_agents, batched=False, exc=TaskContractError)
         self._mask = mask
         return {"obs": team, "state": state, "action_mask": mask}
 
+    def _name(self) -> str:
+        return f"task {self.task_id!r}" if self.task_id else type(self.parallel_env).__name__
+
     def _team_reward(self, rewards: dict[str, float]) -> float:
-        values = np.array([rewards[a] for a in self._live if a in rewards], dtype=np.float64)
+        missing = [a for a in self._live if a not in rewards]
+        if missing:
+            raise TaskContractError(
+                f"the rewards of step {self._t} leave out agents {missing}: every agent that acted must get the team "
+                f"reward (got rewards for {sorted(rewards)})"
+            )
+        self._check_agents(rewards, f"the rewards of step {self._t}")
+        values = np.array([rewards[a] for a in self._live], dtype=np.float64)
         if values.size == 0:
             return 0.0
+        if not np.isfinite(values).all():
+            found = {a: float(rewards[a]) for a in self._live}
+            raise NonFiniteError(f"{self._name()}: rewards of step {self._t} are not finite: {found}")
         if values.max() - values.min() > REWARD_TOLERANCE * (1.0 + np.abs(values).max()):
             found = {a: float(rewards[a]) for a in self._live if a in rewards}
             raise TaskContractError(

@@ -27,6 +27,16 @@ def make_task_vec_env(
     return vec_env
 
 
+def can_copy(env: Any) -> bool:
+    """Whether ``n_envs`` copies of ``env`` can be made: an id, a VecEnv (used as it is) or a batched family's env.
+
+    A TeamEnv or PettingZoo env instance is one env: it is used alone (``n_envs=1``).
+    """
+    from sb3_mattar.envs.base import BatchedParallelEnv
+
+    return isinstance(env, (str, VecEnv, BatchedParallelEnv))
+
+
 def check_team_spaces(vec_env: VecEnv, original: Any = None) -> None:
     """Raise a TypeError unless ``vec_env`` has TeamEnv spaces (Dict obs/state/action_mask, MultiDiscrete)."""
     obs_space, act_space = vec_env.observation_space, vec_env.action_space

@@ -14,6 +14,8 @@ import numpy as np
 import torch as th
 
 from sb3_mattar.common.layout import EntityLayout
+from sb3_mattar.common.team_env import TaskContractError
+from sb3_mattar.common.validation import all_finite, episode_error, first_bad
 
 
 class EpisodeBatch(NamedTuple):
@@ -52,6 +54,11 @@ class EpisodeBuffer:
     :param buffer_size: number of episodes kept (oldest overwritten first).
     :param n_envs: number of parallel environments writing into the buffer.
     :param obs_dtype: storage dtype of observations and states.
+    :param task_id: the task's name in error messages.
+
+    A finished episode is checked before it is stored (:meth:`finish`): observations, states
+    and rewards must be finite (with ``float16`` storage, values beyond its range of 65504 become
+    infinite and are caught too) and every agent must have an available action at every step.
     """
 
     def __init__(
@@ -61,6 +68,7 @@ class EpisodeBuffer:
         buffer_size: int = 5000,
         n_envs: int = 1,
         obs_dtype: type[np.floating] | np.dtype = np.float32,
+        task_id: str = "task",
     ) -> None:
         if episode_limit < 1:
             raise ValueError(f"episode_limit must be >= 1, got {episode_limit}")
@@ -71,6 +79,7 @@ class EpisodeBuffer:
         self.buffer_size = int(buffer_size)
         self.n_envs = int(n_envs)
         self.obs_dtype = np.dtype(obs_dtype)
+        self.task_id = task_id
         self.pos = 0
         self.full = False
         self.data = self._allocate(self.buffer_size)
@@ -163,12 +172,40 @@ class EpisodeBuffer:
         self.step_in_episode += 1
 
     def finish(self, env_indices: np.ndarray) -> None:
-        """Copy the finished episodes of ``env_indices`` into the ring."""
-        for i in np.asarray(env_indices).reshape(-1):
+        """Copy the finished episodes of ``env_indices`` into the ring.
+
+        :raise NonFiniteError: if an episode holds NaN / infinite values; TaskContractError: if an agent
+            has no available action at some step. Nothing is stored then.
+        """
+        env_indices = np.asarray(env_indices).reshape(-1)
+        for i in env_indices:
+            self._check_episode(int(i))
+        for i in env_indices:
             for key, arr in self.data.items():
                 arr[self.pos] = self.staging[key][i]
             self.pos = (self.pos + 1) % self.buffer_size
             self.full = self.full or self.pos == 0
+
+    def _check_episode(self, i: int) -> None:
+        s, n_steps = self.staging, int(self.step_in_episode[i])
+        obs, state, reward = s["obs"][i, : n_steps + 1], s["state"][i, : n_steps + 1], s["reward"][i, :n_steps]
+        avail = s["avail"][i, : n_steps + 1]
+        if all_finite(obs) and all_finite(state) and all_finite(reward) and avail.any(-1).all():
+            return
+        for field, arr in (("obs", obs), ("state", state), ("reward", reward)):
+            if not all_finite(arr):
+                index, value = first_bad(arr)
+                agent = str(index[1]) if field == "obs" else None
+                # obs[t] is what step t returned (obs[0]: the reset), reward[t] the reward of step t + 1
+                step = index[0] + 1 if field == "reward" else index[0]
+                raise episode_error(self.task_id, field, step, agent, value, n_steps, i)
+        step, agent = (int(v) for v in np.argwhere(~avail.any(-1))[0])
+        when = "at reset" if step == 0 else f"after step {step}"
+        raise TaskContractError(
+            f"task {self.task_id!r}: agent {agent} has no available action {when} in an episode of {n_steps} "
+            f"steps (env copy {i}); every agent needs at least one (an absent agent gets the no-op only). The episode "
+            "was not stored"
+        )
 
     # -- sampling ----------------------------------------------------------------------------------
     def can_sample(self, batch_size: int) -> bool:
@@ -216,6 +253,4 @@ def concat_batches(batches: list[EpisodeBatch]) -> EpisodeBatch:
         return th.cat([x, x.new_zeros((x.shape[0], length - x.shape[1], *x.shape[2:]))], dim=1)
 
     lengths = {"obs": t_max + 1, "state": t_max + 1, "avail": t_max + 1}
-    return EpisodeBatch(
-        *(th.cat([pad(getattr(b, f), lengths.get(f, t_max)) for b in batches]) for f in EpisodeBatch._fields)
-    )
+    return EpisodeBatch(*(th.cat([pad(getattr(b, f), lengths.get(f, t_max)) for b in batches]) for f in EpisodeBatch._fields))

@@ -31,6 +31,18 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
 from sb3_mattar.common.layout import OWN, EntityLayout
+from sb3_mattar.common.team_env import TaskContractError
+from sb3_mattar.common.validation import (
+    NonFiniteError,
+    all_finite,
+    check_finite_array,
+    check_finite_loss,
+    check_int,
+    check_mask,
+    check_number,
+    first_bad,
+    mask_values_ok,
+)
 from sb3_mattar.mattar.task_rep import TaskRepresentation
 
 TensorDict = dict[str, th.Tensor]
@@ -91,6 +103,9 @@ class TransitionData:
                 f"TransitionData({self.task_id!r}).actions must lie in [0, {lay.n_actions}), "
                 f"found [{self.actions.min()}, {self.actions.max()}]"
             )
+        for name in ("obs", "state", "next_obs", "next_state", "reward"):
+            agent_axis = 1 if name in ("obs", "next_obs") else None
+            check_finite_array(getattr(self, name), f"TransitionData({self.task_id!r}).{name}", agent_axis)
 
     def __len__(self) -> int:
         return len(self.obs)
@@ -215,7 +230,31 @@ def collect_random_transitions(
             bar.update(1)
     if bar is not None:
         bar.close()
+    _check_collected(buf, n_envs, task_id)
     return TransitionData(**{k: v[:n_steps] for k, v in buf.items()}, layout=layout, task_id=task_id)
+
+
+def _check_collected(buf: dict[str, np.ndarray], n_envs: int, task_id: str) -> None:
+    """Raise naming the field, agent, collection step and env copy of the first NaN / infinite value or bad mask."""
+    # what a step returned comes first: a bad observation shows in next_obs before it shows in obs
+    for name in ("next_obs", "next_state", "reward", "obs", "state"):
+        if all_finite(buf[name]):
+            continue
+        index, value = first_bad(buf[name])
+        agent = f" of agent {index[1]}" if name in ("obs", "next_obs") else ""
+        step, copy = index[0] // n_envs + 1, index[0] % n_envs
+        when = "at the reset before" if name in ("obs", "state") else "returned by"
+        raise NonFiniteError(
+            f"task {task_id!r}: {name}{agent} is {value} {when} random-policy collection step {step} (env copy {copy}); "
+            "the env must return finite observations, states and rewards. Nothing was trained on this data"
+        )
+    mask = buf["action_mask"]
+    if mask_values_ok(mask) and mask.any(-1).all():
+        return
+    bad = ((mask != 0) & (mask != 1)).any(-1) | ~mask.any(-1)
+    row, agent = (int(i) for i in np.argwhere(bad)[0])
+    where = f"task {task_id!r}: action_mask at random-policy collection step {row // n_envs + 1} (env copy {row % n_envs})"
+    check_mask(mask[row], where, batched=False, exc=TaskContractError)
 
 
 def _env_id(vec_env: VecEnv) -> str:
@@ -620,6 +659,10 @@ def train_explainer(
     :return: source id -> loss of every update.
     """
     _check_sources(explainer, datasets, zs)
+    check_int(n_updates, "n_updates", low=0, what="explainer training steps")
+    check_int(batch_size, "batch_size", low=1, what="transitions per task per step")
+    check_number(lr, "lr", low=0.0, low_open=True)
+    check_number(max_grad_norm, "max_grad_norm", low=0.0, low_open=True, allow_inf=True)
     device = explainer.own_state_flag.device
     rng = np.random.default_rng(seed)
     # tasks with the same layout (e.g. the Navigation goals) go through the model in one pass
@@ -638,6 +681,9 @@ def train_explainer(
             per_task = explainer.loss(batch, z_group[lay], lambda1, lambda2, reduce=False, layout=lay).mean(-1)
             losses.update(zip(names, per_task, strict=True))
         total = th.stack(list(losses.values())).sum()
+        if not bool(th.isfinite(total)):
+            bad = {k: float(v) for k, v in losses.items() if not th.isfinite(v)}
+            check_finite_loss(float(total), "the representation explainer's loss", f"at phase-1 update {update} ({bad})")
         optimizer.zero_grad()
         total.backward()
         th.nn.utils.clip_grad_norm_(explainer.parameters(), max_grad_norm)
@@ -754,6 +800,12 @@ def infer_task_representation(
         raise TypeError(f"data must be a TransitionData, got {type(data).__name__}")
     if not source_zs:
         raise ValueError("need at least one source task representation")
+    check_int(n_updates, "n_updates", low=1, what="optimisation steps on mu")
+    check_int(batch_size, "batch_size", low=1)
+    check_int(eval_size, "eval_size", low=1)
+    check_number(lr, "lr", low=0.0, low_open=True)
+    for name, value in (("lambda_h", lambda_h), ("lambda1", lambda1), ("lambda2", lambda2), ("lambda_loc", lambda_loc)):
+        check_number(value, name)
     explainer.check_layout(data.layout, name=f"task {task_id or data.task_id!r}")
     device = explainer.own_state_flag.device
     names = list(source_zs)
@@ -775,10 +827,17 @@ def infer_task_representation(
             entropy = -(mu * th.log(mu.clamp(min=1e-12))).sum()
             loss = explainer.loss(data.sample(batch_size, rng, device), mu @ z_src, lambda1, lambda2, layout=data.layout)
             objective = loss + lambda_h * entropy + lambda_loc * (mu @ own_fit)
+            value = objective.item()
+            check_finite_loss(
+                value,
+                "the task-representation objective",
+                f"at inference step {len(curve) + 1} of task {task_id or data.task_id!r} (prediction loss {loss.item()}, "
+                f"entropy {entropy.item()}, lambda_h {lambda_h}, lambda_loc {lambda_loc}); mu was not updated",
+            )
             optimizer.zero_grad()
             objective.backward()
             optimizer.step()
-            curve.append(objective.item())
+            curve.append(value)
             if bar is not None:
                 bar.update(1)
     finally:

@@ -22,7 +22,21 @@ from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout, LayoutError
-from sb3_mattar.common.utils import make_task_vec_env, task_episode_limit, task_id_of, task_layout
+from sb3_mattar.common.team_env import TaskContractError
+from sb3_mattar.common.utils import can_copy, make_task_vec_env, task_episode_limit, task_id_of, task_layout
+from sb3_mattar.common.validation import (
+    NonFiniteError,
+    check_bool,
+    check_choice,
+    check_finite_array,
+    check_finite_loss,
+    check_int,
+    check_mask,
+    check_number,
+    check_optional_dict,
+    check_schedule_or_number,
+    mask_values_ok,
+)
 from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches
 from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buffers, save_checkpoint
 from sb3_mattar.mattar.losses import masked_td_loss, td_targets
@@ -236,16 +250,6 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             support_multi_env=True,
             seed=seed,
         )
-        if task_rep not in TASK_REPS:
-            raise ValueError(f"task_rep must be one of {TASK_REPS}, got {task_rep!r}")
-        if update_schedule not in UPDATE_SCHEDULES:
-            raise ValueError(f"update_schedule must be one of {UPDATE_SCHEDULES}, got {update_schedule!r}")
-        if exploration_schedule not in EXPLORATION_SCHEDULES:
-            raise ValueError(f"exploration_schedule must be one of {EXPLORATION_SCHEDULES}, got {exploration_schedule!r}")
-        if not 0.0 <= td_lambda <= 1.0:
-            raise ValueError(f"td_lambda must be in [0, 1], got {td_lambda}")
-        if obs_dtype not in ("float32", "float16"):
-            raise ValueError(f"obs_dtype must be 'float32' or 'float16', got {obs_dtype!r}")
         self.buffer_size = buffer_size
         self.batch_size = batch_size
         self.gamma = gamma
@@ -295,6 +299,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         self._runners: dict[str, TaskRunner] = {}
         # what save_checkpoint(extra=...) stored, after load_checkpoint
         self.checkpoint_extra: dict[str, Any] | None = None
+        self._validate_hyperparameters()
 
         if env is not None:
             extra = list(sources or [])
@@ -304,8 +309,61 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         if _init_setup_model:
             self._setup_model()
 
+    # -- hyperparameter validation -------------------------------------------------------------
+    def _validate_hyperparameters(self) -> None:
+        """Check every public hyperparameter; a ValueError names it, the allowed range and the value.
+
+        Runs in ``__init__`` and again when a model is built or loaded (``_setup_model``), so a
+        saved file with an edited value is refused too. A new constructor knob gets its line here.
+        """
+        check_schedule_or_number(self.learning_rate, "learning_rate")
+        check_int(self.buffer_size, "buffer_size", low=1, what="episodes kept per task")
+        check_int(self.batch_size, "batch_size", low=1, what="episodes sampled per task per update")
+        if self.buffer_size < self.batch_size:
+            raise ValueError(
+                f"buffer_size={self.buffer_size} is smaller than batch_size={self.batch_size}: a buffer could never hold "
+                "a batch, so no update would ever happen; use buffer_size >= batch_size"
+            )
+        check_number(self.gamma, "gamma", 0.0, 1.0, what="the discount factor")
+        check_int(self.target_update_interval, "target_update_interval", low=1, what="episodes between target updates")
+        check_number(self.exploration_initial_eps, "exploration_initial_eps", 0.0, 1.0)
+        check_number(self.exploration_final_eps, "exploration_final_eps", 0.0, 1.0)
+        check_int(self.exploration_steps, "exploration_steps", low=0, what="env steps of the epsilon decay")
+        check_number(self.max_grad_norm, "max_grad_norm", low=0.0, low_open=True, allow_inf=True, what="inf: no clipping")
+        check_number(
+            self.gradient_steps, "gradient_steps", low=0.0, low_open=True, what="updates per collected episode, e.g. 0.5 or 2"
+        )
+        check_int(self.n_envs, "n_envs", low=1, what="parallel copies of each task")
+        check_choice(self.update_schedule, "update_schedule", UPDATE_SCHEDULES)
+        check_choice(self.exploration_schedule, "exploration_schedule", EXPLORATION_SCHEDULES)
+        check_number(self.td_lambda, "td_lambda", 0.0, 1.0, what="0: one-step targets, 1: Monte Carlo returns")
+        check_choice(self.task_rep, "task_rep", TASK_REPS)
+        check_bool(self.use_task_rep, "use_task_rep")
+        check_int(self.task_rep_dim, "task_rep_dim", low=1, what="dimension of z, >= the number of source tasks")
+        check_int(self.repr_steps, "repr_steps", low=1, what="random-policy steps per source task in phase 1")
+        check_number(self.lambda1, "lambda1", low=0.0, what="weight of the observation error")
+        check_number(self.lambda2, "lambda2", low=0.0, what="weight of the reward error")
+        check_number(self.lambda_h, "lambda_h", what="weight of the entropy of mu; negative spreads mu")
+        check_number(self.lambda_loc, "lambda_loc", low=0.0, what="weight of the locality term")
+        check_int(self.repr_updates, "repr_updates", low=1, what="explainer training steps in phase 1")
+        check_int(self.repr_batch_size, "repr_batch_size", low=1, what="transitions per source task per step")
+        check_number(self.repr_learning_rate, "repr_learning_rate", low=0.0, low_open=True)
+        check_int(self.adapt_updates, "adapt_updates", low=1, what="optimisation steps on mu")
+        check_number(self.adapt_learning_rate, "adapt_learning_rate", low=0.0, low_open=True)
+        check_optional_dict(self.explainer_kwargs, "explainer_kwargs")
+        check_choice(self.obs_dtype, "obs_dtype", ("float32", "float16"))
+        if self.vec_env_cls is not None and not (isinstance(self.vec_env_cls, type) and issubclass(self.vec_env_cls, VecEnv)):
+            raise ValueError(f"vec_env_cls must be a VecEnv class (e.g. SubprocVecEnv) or None, got {self.vec_env_cls!r}")
+        check_optional_dict(self.env_kwargs, "env_kwargs")
+        check_optional_dict(self.policy_kwargs, "policy_kwargs")
+        check_int(self._stats_window_size, "stats_window_size", low=1, what="episodes averaged in the statistics")
+        check_int(self.verbose, "verbose", low=0, high=2)
+        if self.seed is not None:
+            check_int(self.seed, "seed", low=0)
+
     # -- setup ---------------------------------------------------------------------------------
     def _setup_model(self) -> None:
+        self._validate_hyperparameters()
         if self.model_layout is None:
             raise ValueError("MATTAR has no task: give it source tasks (env=...) before building the networks")
         self._setup_lr_schedule()
@@ -361,7 +419,9 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             info = self.task_registry.get(task_id) or self._new_source(task_id, layout)
             info.layout, info.episode_limit = layout, task_episode_limit(vec_env)
             self.task_registry[task_id] = info
-            buffer = EpisodeBuffer(layout, info.episode_limit, self.buffer_size, vec_env.num_envs, np.dtype(self.obs_dtype))
+            buffer = EpisodeBuffer(
+                layout, info.episode_limit, self.buffer_size, vec_env.num_envs, np.dtype(self.obs_dtype), task_id=task_id
+            )
             runners[task_id] = TaskRunner(info, vec_env, buffer, self._stats_window_size)
         self._runners = runners
         first = next(iter(runners.values()))
@@ -436,7 +496,8 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         """Register (or update) a non-source task with its representation z (used by ``adapt``)."""
         z = np.asarray(z, dtype=np.float32).reshape(-1)
         if z.shape != (self.task_rep_dim,):
-            raise ValueError(f"z must have shape ({self.task_rep_dim},), got {z.shape}")
+            raise ValueError(f"z must have shape ({self.task_rep_dim},) (task_rep_dim), got {z.shape}")
+        check_finite_array(z, f"z of task {task_id!r}")
         old = self.task_registry.get(task_id)
         if old is not None and old.is_source:
             raise ValueError(f"task {task_id!r} is a source task; its z is fixed")
@@ -497,6 +558,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         :param env: train on these tasks from now on (see :meth:`set_env`; e.g. fine-tuning an adapted
             task with its z fixed).
         """
+        check_int(total_timesteps, "total_timesteps", low=0, what="env steps to collect")
         if env is not None:
             self.set_env(env)
         if not self._runners:
@@ -522,8 +584,8 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
                 self._after_episodes(n_episodes, runner)
                 if log_interval and self._rollout_index % log_interval == 0:
                     self.dump_logs()
-        except KeyboardInterrupt:
-            # an interrupted step may have left an env half-stepped: restart all running episodes
+        except (KeyboardInterrupt, NonFiniteError, TaskContractError):
+            # an interrupted step may have left an env half-stepped, a bad one was not stored: restart all running episodes
             for runner in runners:
                 runner.last_obs = None
             self._last_obs = None
@@ -564,6 +626,8 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
                 self._rng,
             )
             new_obs, rewards, dones, infos = vec_env.step(actions)
+            if not mask_values_ok(new_obs["action_mask"]):
+                check_mask(new_obs["action_mask"], f"task {runner.info.task_id!r}: action_mask", exc=TaskContractError)
             self.num_timesteps += n_envs
             runner.n_steps += n_envs
             done_idx = np.flatnonzero(dones)
@@ -626,7 +690,8 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         :param batch_size: episodes per task per update (default ``batch_size``).
         :param task_ids: the tasks whose buffers feed every update (default: every training task).
         """
-        batch_size = batch_size or self.batch_size
+        check_int(gradient_steps, "gradient_steps", low=0, what="updates to run")
+        batch_size = self.batch_size if batch_size is None else check_int(batch_size, "batch_size", low=1)
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         chosen = self._runners.values() if task_ids is None else [self._runner(k) for k in task_ids]
@@ -637,14 +702,18 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         losses, q_taken = [], []
         for _ in range(gradient_steps):
             loss = th.zeros((), device=self.device)
+            group_losses = []
             for group, z in zip(groups, z_groups, strict=True):
                 batch = concat_batches([runner.buffer.sample(batch_size, self._rng) for runner in group])
                 group_loss, q_mean = self._td_loss(batch, group[0].info.layout, z, n_tasks=len(group))
                 loss = loss + group_loss
+                group_losses.append(group_loss)
                 q_taken.append(q_mean)
+            self._check_update(loss, group_losses, groups, "TD loss")
             self.policy.optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+            grad_norm = th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+            self._check_update(grad_norm, None, groups, "gradient norm of the TD loss")
             self.policy.optimizer.step()
             losses.append(loss.detach())
         self._n_updates += gradient_steps
@@ -652,6 +721,18 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", th.stack(losses).mean().item())
         self.logger.record("train/q_taken_mean", th.stack(q_taken).mean().item())
+
+    def _check_update(
+        self, value: th.Tensor, parts: list[th.Tensor] | None, groups: list[list[TaskRunner]], what: str
+    ) -> None:
+        """Raise before a non-finite loss or gradient reaches the parameters (one scalar sync per update)."""
+        if bool(th.isfinite(value)):
+            return
+        self.policy.optimizer.zero_grad(set_to_none=True)
+        tasks = [r.info.task_id for group in groups for r in group]
+        if parts is not None:
+            tasks = [r.info.task_id for part, group in zip(parts, groups, strict=True) if not th.isfinite(part) for r in group]
+        check_finite_loss(float(value), what, f"at update {self._n_updates + 1} (tasks {tasks})")
 
     def _group_z(self, group: list[TaskRunner], batch_size: int) -> th.Tensor | None:
         """Per-sample z ``[len(group) * batch_size, m]`` for a batch that stacks the group's tasks in order."""
@@ -765,14 +846,10 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             )
         vectorized = obs.ndim == 3
         obs = obs.reshape(-1, layout.n_agents, layout.obs_dim)
-        mask = np.asarray(observation["action_mask"]).astype(bool).reshape(obs.shape[0], layout.n_agents, -1)
-        if mask.shape[-1] != layout.n_actions:
-            raise ValueError(
-                f"action_mask has {mask.shape[-1]} actions per agent, task {info.task_id!r} has {layout.n_actions}"
-            )
+        mask = self._checked_inputs(obs, observation["action_mask"], layout, info.task_id)
         n = obs.shape[0]
         hidden = self._hidden_from_state(state, n, layout.n_agents, episode_start)
-        z_used = self.task_z(info.task_id) if z is None else z
+        z_used = self.task_z(info.task_id) if z is None else self._checked_z(z)
         actions, hidden = self.policy.act(
             th.as_tensor(obs, device=self.device),
             th.as_tensor(mask, device=self.device),
@@ -784,6 +861,28 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         )
         next_state = hidden.view(n, layout.n_agents, -1).cpu().numpy()
         return (actions if vectorized else actions[0]), next_state
+
+    def _checked_inputs(self, obs: np.ndarray, action_mask: Any, layout: EntityLayout, task_id: str | None) -> np.ndarray:
+        """Check observations ``[N, n_agents, obs_dim]`` and the action mask; return the mask as bool ``[N, n, A]``."""
+        name = "observation" if task_id is None else f"task {task_id!r}: observation"
+        check_finite_array(obs, f"{name} 'obs'", agent_axis=1)
+        mask = np.asarray(action_mask)
+        if mask.size != obs.shape[0] * layout.n_agents * layout.n_actions:
+            raise ValueError(
+                f"action_mask has shape {mask.shape}, expected [{obs.shape[0]}, {layout.n_agents}, {layout.n_actions}] "
+                f"(teams, agents, actions) for observations of shape {obs.shape}"
+            )
+        mask = mask.reshape(obs.shape[0], layout.n_agents, layout.n_actions)
+        check_mask(mask, f"{name} 'action_mask'")
+        return mask.astype(bool)
+
+    def _checked_z(self, z: Any) -> np.ndarray:
+        """A task representation given by the caller: shape ``(task_rep_dim,)``, finite."""
+        z = np.asarray(z, dtype=np.float32)
+        if z.shape != (self.task_rep_dim,):
+            raise ValueError(f"z must have shape ({self.task_rep_dim},) (task_rep_dim), got {z.shape}")
+        check_finite_array(z, "z")
+        return z
 
     def _hidden_from_state(
         self, state: np.ndarray | None, n: int, n_agents: int, episode_start: np.ndarray | None
@@ -816,11 +915,15 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         :param deterministic: greedy actions (else epsilon-greedy with ``exploration_final_eps``).
         :param task_id: registry entry to use (default: the env's own task id).
         :param z: representation to feed instead of the registry's.
-        :param n_envs: parallel copies (default ``min(n_episodes, 8)``; ignored for a VecEnv).
+        :param n_envs: parallel copies (default ``min(n_episodes, 8)``, 1 for an env instance that cannot be copied;
+            ignored for a VecEnv).
         :param seed: seed of the evaluation envs.
         :return: ``{"success_rate", "mean_return", "std_return", "mean_length", "n_episodes"}``; for a list,
             ``{"per_task": {id: that dict}, "success_rate", "mean_return", "mean_length"}`` (means over tasks).
         """
+        check_int(n_episodes, "n_episodes", low=1, what="episodes per task")
+        if n_envs is not None:
+            check_int(n_envs, "n_envs", low=1, what="parallel copies")
         if isinstance(env, (list, tuple)):
             per_task = {}
             for k, task in enumerate(env):
@@ -829,7 +932,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             keys = ("success_rate", "mean_return", "mean_length")
             return {"per_task": per_task, **{k: float(np.mean([r[k] for r in per_task.values()])) for k in keys}}
         owned = not isinstance(env, VecEnv)
-        vec_env = self._make_vec_env(env, n_envs=n_envs or min(n_episodes, 8), seed=seed)
+        vec_env = self._make_vec_env(env, n_envs=n_envs or (min(n_episodes, 8) if can_copy(env) else 1), seed=seed)
         try:
             task_id = task_id or task_id_of(env, vec_env, default="")
             if z is None and not self.use_task_rep and task_id not in self.task_registry:
@@ -900,12 +1003,13 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             return self.predict(obs, state, starts, deterministic, task_id=task_id, z=z)
         # an env outside the registry: act with the given z and the env's own layout
         n = obs["obs"].shape[0]
+        mask = self._checked_inputs(np.asarray(obs["obs"], dtype=np.float32), obs["action_mask"], layout, None)
         hidden = self._hidden_from_state(state, n, layout.n_agents, starts)
         actions, hidden = self.policy.act(
             th.as_tensor(obs["obs"], dtype=th.float32, device=self.device),
-            th.as_tensor(obs["action_mask"], device=self.device).bool(),
+            th.as_tensor(mask, device=self.device),
             layout,
-            self._z_tensor(z, n),
+            self._z_tensor(self._checked_z(z), n),
             hidden,
             epsilon=0.0 if deterministic else self.exploration_final_eps,
             rng=self._rng,

@@ -13,7 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from sb3_mattar.common.utils import task_episode_limit, task_id_of, task_layout
+from sb3_mattar.common.utils import can_copy, task_episode_limit, task_id_of, task_layout
+from sb3_mattar.common.validation import check_int
 from sb3_mattar.mattar.explainer import (
     RepresentationExplainer,
     TransitionData,
@@ -172,9 +173,9 @@ class RepresentationMixin:
         if isinstance(env_or_data, TransitionData):
             self._check_layout(env_or_data.layout, env_or_data.task_id or "the data")
             return env_or_data, None
-        if steps < 1:
-            raise ValueError(f"steps must be >= 1, got {steps}")
-        vec_env = self._make_vec_env(env_or_data, seed=seed)
+        check_int(steps, "steps", low=1, what="random-policy env steps to collect")
+        # one env instance (a TeamEnv or PettingZoo env) cannot be copied: collect from it alone
+        vec_env = self._make_vec_env(env_or_data, n_envs=self.n_envs if can_copy(env_or_data) else 1, seed=seed)
         task_id = task_id_of(env_or_data, vec_env, default="unseen-task")
         # a clear error before spending time on collection
         self._check_layout(task_layout(vec_env), task_id)
@@ -182,12 +183,13 @@ class RepresentationMixin:
         return data, vec_env
 
     def _infer(self, data: TransitionData, seed: int | None, n_updates: int | None, progress_bar: bool) -> TaskRepresentation:
+        n_updates = self.adapt_updates if n_updates is None else check_int(n_updates, "n_updates", low=1, what="steps on mu")
         source_zs = {task_id: info.z for task_id, info in self.task_registry.items() if info.is_source}
         return infer_with_explainer(
             self.explainer,
             data,
             source_zs,
-            n_updates=n_updates or self.adapt_updates,
+            n_updates=n_updates,
             lr=self.adapt_learning_rate,
             lambda_h=self.lambda_h,
             lambda1=self.lambda1,
