@@ -197,19 +197,22 @@ def test_non_finite_env_data_stops_learn_before_anything_is_stored(field, messag
     assert model._runners[TASK].last_obs is None
 
 
-def test_non_finite_obs_from_a_pettingzoo_env_names_the_agent_and_step():
-    with pytest.raises(NonFiniteError, match=r"task 'faulty/nan_obs': observation at step 3 of agent 'agent_1' is nan"):
-        run_faulty("nan_obs")
-
-
-def test_non_finite_reward_from_a_pettingzoo_env():
-    with pytest.raises(NonFiniteError, match=r"rewards of step 3 are not finite: \{'agent_0': inf, 'agent_1': inf\}"):
-        run_faulty("inf_reward")
-
-
-def test_non_finite_state_from_a_pettingzoo_env():
-    with pytest.raises(NonFiniteError, match=r"task 'faulty/nan_state': state at step 3 is nan"):
-        run_faulty("nan_state")
+@pytest.mark.parametrize(
+    ("fault", "error", "message"),
+    [
+        ("nan_obs", NonFiniteError, r"task 'faulty/nan_obs': observation at step 3 of agent 'agent_1' is nan"),
+        ("inf_reward", NonFiniteError, r"rewards of step 3 are not finite: \{'agent_0': inf, 'agent_1': inf\}"),
+        ("nan_state", NonFiniteError, r"task 'faulty/nan_state': state at step 3 is nan"),
+        ("mask_minus_one", TaskContractError, r"action mask at step 3 of agent 'agent_1' holds -1 for action 1: .* 0 .* or 1"),
+        ("mask_zero", TaskContractError, r"action mask at step 3 of agent 'agent_1' has no available action"),
+        ("reward_missing", TaskContractError, r"rewards of step 3 leave out agents \['agent_1'\]"),
+        ("state_none", TaskContractError, r"state\(\) returned None \(step 3\)"),
+        ("stranger", TaskContractError, r"agents \['agent_9'\] that are not in possible_agents"),
+    ],
+)
+def test_team_env_names_the_agent_and_step_of_a_broken_contract(fault, error, message):
+    with pytest.raises(error, match=message):
+        run_faulty(fault)
 
 
 def test_non_finite_phase1_data_stops_before_the_explainer_trains():
@@ -288,11 +291,6 @@ def test_nan_lambda_h_is_refused(trained):
 
 
 # -- 6. action masks and broken task contracts -----------------------------------------------------------
-def test_mask_value_minus_one_is_refused():
-    with pytest.raises(TaskContractError, match=r"action mask at step 3 of agent 'agent_1' holds -1 for action 1"):
-        run_faulty("mask_minus_one")
-
-
 def test_mask_value_minus_one_from_a_vec_env_stops_learn():
     model = MATTAR("PINPolicy", Poison(make_team_vec_env(TASK, n_envs=2), "action_mask", at=2, value=-1), **NO_REP)
     before = snapshot(model)
@@ -301,31 +299,11 @@ def test_mask_value_minus_one_from_a_vec_env_stops_learn():
     assert_unchanged(model, before)
 
 
-def test_all_zero_mask_of_a_live_agent_is_refused():
-    with pytest.raises(TaskContractError, match=r"action mask at step 3 of agent 'agent_1' has no available action"):
-        run_faulty("mask_zero")
-
-
 def test_all_zero_mask_from_a_vec_env_is_not_stored():
     model = MATTAR("PINPolicy", Poison(make_team_vec_env(TASK, n_envs=2), "action_mask", at=4, value=0), **NO_REP)
     with pytest.raises(TaskContractError, match=r"agent 1 has no available action after step 4"):
         model.learn(200)
     assert_buffer_clean(model.get_task_buffer(TASK))
-
-
-def test_rewards_that_leave_out_an_agent_are_refused():
-    with pytest.raises(TaskContractError, match=r"rewards of step 3 leave out agents \['agent_1'\]"):
-        run_faulty("reward_missing")
-
-
-def test_state_none_is_refused():
-    with pytest.raises(TaskContractError, match=r"state\(\) returned None \(step 3\)"):
-        run_faulty("state_none")
-
-
-def test_agent_missing_from_possible_agents_is_named():
-    with pytest.raises(TaskContractError, match=r"agents \['agent_9'\] that are not in possible_agents"):
-        run_faulty("stranger")
 
 
 def test_unequal_rewards_are_reported_at_the_first_step_with_rewards():

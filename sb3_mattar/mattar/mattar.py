@@ -37,6 +37,7 @@ from sb3_mattar.common.validation import (
     check_schedule_or_number,
     mask_values_ok,
 )
+from sb3_mattar.common.vec_env import TeamVecEnv
 from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches
 from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buffers, save_checkpoint
 from sb3_mattar.mattar.losses import masked_td_loss, td_targets
@@ -113,6 +114,8 @@ class TaskRunner:
         self.ep_successes: deque = deque(maxlen=stats_window_size)
         self.n_episodes = 0
         self.n_steps = 0  # env steps collected on this task (its own epsilon schedule)
+        # our batched cores build masks from tables (TeamEnv checks those of other envs itself); others: every step
+        self.check_masks = not isinstance(vec_env, TeamVecEnv)
 
 
 class MATTAR(RepresentationMixin, BaseAlgorithm):
@@ -626,7 +629,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
                 self._rng,
             )
             new_obs, rewards, dones, infos = vec_env.step(actions)
-            if not mask_values_ok(new_obs["action_mask"]):
+            if runner.check_masks and not mask_values_ok(new_obs["action_mask"]):
                 check_mask(new_obs["action_mask"], f"task {runner.info.task_id!r}: action_mask", exc=TaskContractError)
             self.num_timesteps += n_envs
             runner.n_steps += n_envs
@@ -709,11 +712,11 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
                 loss = loss + group_loss
                 group_losses.append(group_loss)
                 q_taken.append(q_mean)
-            self._check_update(loss, group_losses, groups, "TD loss")
             self.policy.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
-            self._check_update(grad_norm, None, groups, "gradient norm of the TD loss")
+            # before the step: a non-finite loss or gradient never reaches the parameters
+            self._check_update(loss, grad_norm, group_losses, groups)
             self.policy.optimizer.step()
             losses.append(loss.detach())
         self._n_updates += gradient_steps
@@ -723,16 +726,19 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         self.logger.record("train/q_taken_mean", th.stack(q_taken).mean().item())
 
     def _check_update(
-        self, value: th.Tensor, parts: list[th.Tensor] | None, groups: list[list[TaskRunner]], what: str
+        self, loss: th.Tensor, grad_norm: th.Tensor, group_losses: list[th.Tensor], groups: list[list[TaskRunner]]
     ) -> None:
-        """Raise before a non-finite loss or gradient reaches the parameters (one scalar sync per update)."""
-        if bool(th.isfinite(value)):
+        """Raise if the TD loss or its gradient is NaN / infinite (one scalar sync per update)."""
+        if bool(th.isfinite(loss + grad_norm)):
             return
         self.policy.optimizer.zero_grad(set_to_none=True)
+        where = f"at update {self._n_updates + 1}"
+        if not th.isfinite(loss):
+            pairs = zip(group_losses, groups, strict=True)
+            bad = [r.info.task_id for part, group in pairs if not th.isfinite(part) for r in group]
+            check_finite_loss(float(loss), "TD loss", f"{where} (tasks {bad})")
         tasks = [r.info.task_id for group in groups for r in group]
-        if parts is not None:
-            tasks = [r.info.task_id for part, group in zip(parts, groups, strict=True) if not th.isfinite(part) for r in group]
-        check_finite_loss(float(value), what, f"at update {self._n_updates + 1} (tasks {tasks})")
+        check_finite_loss(float(grad_norm), "gradient norm of the TD loss", f"{where} (tasks {tasks})")
 
     def _group_z(self, group: list[TaskRunner], batch_size: int) -> th.Tensor | None:
         """Per-sample z ``[len(group) * batch_size, m]`` for a batch that stacks the group's tasks in order."""
