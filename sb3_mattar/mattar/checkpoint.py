@@ -226,7 +226,8 @@ def _runner_state(runner: TaskRunner) -> dict[str, Any]:
     return {
         "task_id": runner.info.task_id,
         "n_envs": runner.vec_env.num_envs,
-        "n_episodes": runner.n_episodes,
+        # every number the runner counts (n_episodes, n_steps, ...): a new counter is saved without code here
+        "counters": {k: v for k, v in vars(runner).items() if isinstance(v, (int, float)) and not isinstance(v, bool)},
         "ep_rewards": [float(x) for x in runner.ep_rewards],
         "ep_successes": [float(x) for x in runner.ep_successes],
         "buffer": buffer_state(runner.buffer, with_staging=running is not None),
@@ -322,7 +323,11 @@ def load_checkpoint(
 
 def _restore_runner(model: MATTAR, runner: TaskRunner, entry: dict[str, Any], k: int) -> None:
     task_id = entry["task_id"]
-    runner.n_episodes = int(entry["n_episodes"])
+    for name, value in entry["counters"].items():
+        current = getattr(runner, name, None)
+        if not isinstance(current, (int, float)) or isinstance(current, bool) or not isinstance(value, (int, float)):
+            raise CheckpointError(f"task {task_id!r}: saved counter {name!r}={value!r} does not fit this version's runner")
+        setattr(runner, name, type(current)(value))
     runner.ep_rewards.extend(entry["ep_rewards"])
     runner.ep_successes.extend(entry["ep_successes"])
     running = entry["running"]
