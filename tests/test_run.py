@@ -135,7 +135,7 @@ def test_td_lambda_feeds_the_td_loss():
         model.td_lambda = lam
         losses[lam] = model._td_loss(batch, layout, None)[0].item()
     assert len({round(v, 6) for v in losses.values()}) == 3, losses
-    with pytest.raises(ValueError, match=r"td_lambda must be in \[0, 1\]"):
+    with pytest.raises(ValueError, match=r"td_lambda must be a number in \[0, 1\]"):
         MATTAR("PINPolicy", "mattar/Spread-2-v0", td_lambda=1.5, **kwargs)
     with pytest.raises(ValueError, match="update_schedule must be one of"):
         MATTAR("PINPolicy", "mattar/Spread-2-v0", update_schedule="round_robin", **kwargs)
@@ -225,7 +225,7 @@ def test_task_rep_options():
     assert ablation.policy.z_dim == 0
     ablation.learn(100)
     assert ablation.explainer is None
-    defaults = MATTAR("PINPolicy", "mattar/Spread-2-v0", n_envs=1, buffer_size=2)
+    defaults = MATTAR("PINPolicy", "mattar/Spread-2-v0", n_envs=1, buffer_size=32)  # the smallest for batch_size 32
     for attr, value in (("task_rep_dim", 32), ("repr_steps", 50_000), ("lambda1", 1.0), ("lambda2", 10.0), ("lambda_h", 0.1)):
         assert getattr(defaults, attr) == value
 

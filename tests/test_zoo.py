@@ -18,7 +18,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "zoo_configs").glob("*.yml"))
 # keys rl-zoo consumes itself; the rest goes to MATTAR's constructor
 ZOO_KEYS = {"n_timesteps", "n_envs", "monitor_kwargs", "policy", "env_wrapper", "callback", "normalize", "frame_stack"}
-TINY = "repr_steps:300 repr_updates:5 adapt_updates:5 buffer_size:20 batch_size:4 n_envs:2 target_update_interval:10"
+# buffer_size: the sampler may choose batch_size up to 64, and a buffer must hold a batch
+TINY = "repr_steps:300 repr_updates:5 adapt_updates:5 buffer_size:64 batch_size:4 n_envs:2 target_update_interval:10"
 
 pytest.importorskip("rl_zoo3")
 
@@ -114,8 +115,8 @@ def test_every_config_key_builds_its_model(config):
         if env_id == "default":
             continue
         kwargs = {k: v for k, v in params.items() if k not in ZOO_KEYS}
-        # small buffers: the test checks construction, not memory
-        kwargs.update(buffer_size=2, n_envs=1)
+        # small buffers (the smallest that holds a batch): the test checks construction, not memory
+        kwargs.update(buffer_size=kwargs.get("batch_size", 32), n_envs=1)
         model = MATTAR(params["policy"], env_id, **kwargs)
         assert model.source_task_ids[0] == env_id
         assert len(model.source_task_ids) == 1 + len(params.get("sources", []))

@@ -209,6 +209,6 @@ def check_optional_dict(value: Any, name: str) -> None:
 
 
 def check_schedule_or_number(value: Any, name: str) -> None:
-    """A learning rate: a number > 0, or a schedule (a callable of the remaining progress)."""
+    """A learning rate: a number >= 0 (0 freezes the weights, as rl-zoo's ``enjoy`` loads models), or a schedule."""
     if not callable(value):
-        check_number(value, name, low=0.0, low_open=True, what="or a schedule: a function of the remaining progress")
+        check_number(value, name, low=0.0, what="or a schedule: a function of the remaining progress")
