@@ -7,9 +7,8 @@ import io
 import pathlib
 import sys
 import time
-import warnings
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -17,17 +16,34 @@ import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.save_util import save_to_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout, LayoutError
-from sb3_mattar.common.utils import make_task_vec_env, task_episode_limit, task_id_of, task_layout
+from sb3_mattar.common.team_env import TaskContractError
+from sb3_mattar.common.utils import can_copy, make_task_vec_env, task_episode_limit, task_id_of, task_layout
+from sb3_mattar.common.validation import (
+    NonFiniteError,
+    check_bool,
+    check_choice,
+    check_finite_array,
+    check_finite_loss,
+    check_int,
+    check_mask,
+    check_number,
+    check_optional_dict,
+    check_schedule_or_number,
+    mask_values_ok,
+)
+from sb3_mattar.common.vec_env import TeamVecEnv
 from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches
+from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buffers, save_checkpoint
 from sb3_mattar.mattar.losses import masked_td_loss, td_targets
 from sb3_mattar.mattar.policies import _MASKED, PINPolicy
 from sb3_mattar.mattar.representation import RepresentationMixin
+from sb3_mattar.mattar.saving import PLAIN_KEY, encode_save_data, safe_load_arguments
 from sb3_mattar.mattar.task_rep import orthonormal_representations
 
 SelfMATTAR = TypeVar("SelfMATTAR", bound="MATTAR")
@@ -54,6 +70,38 @@ class TaskInfo:
     is_source: bool
     episode_limit: int | None = None
 
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON data (what a saved model holds)."""
+        return {
+            "task_id": self.task_id,
+            "layout": self.layout.to_dict(),
+            "z": np.asarray(self.z, dtype=np.float32).tolist(),
+            "is_source": bool(self.is_source),
+            "episode_limit": None if self.episode_limit is None else int(self.episode_limit),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Any, where: str = "task") -> TaskInfo:
+        """The inverse of :meth:`to_dict`, checked: a ValueError names ``where`` and the field."""
+        if not isinstance(data, dict) or not {"task_id", "layout", "z", "is_source"} <= set(data):
+            raise ValueError(f"{where} must be an object with task_id, layout, z and is_source, got {data!r:.200}")
+        try:
+            layout = EntityLayout.from_dict(data["layout"])
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}.layout is not a valid entity layout: {e}") from e
+        z = data["z"]
+        if not isinstance(z, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in z):
+            raise ValueError(f"{where}.z must be a list of numbers")
+        z = np.asarray(z, dtype=np.float32)
+        if not np.isfinite(z).all():
+            raise ValueError(f"{where}.z holds NaN or infinite values")
+        limit = data.get("episode_limit")
+        if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
+            raise ValueError(f"{where}.episode_limit must be an int >= 1 or null, got {limit!r}")
+        if not isinstance(data["is_source"], bool) or not isinstance(data["task_id"], str):
+            raise ValueError(f"{where}: task_id must be a string and is_source a bool")
+        return cls(data["task_id"], layout, z, data["is_source"], limit)
+
 
 class TaskRunner:
     """Everything needed to collect episodes of one training task (not saved): VecEnv, buffer, GRU state."""
@@ -66,6 +114,8 @@ class TaskRunner:
         self.ep_successes: deque = deque(maxlen=stats_window_size)
         self.n_episodes = 0
         self.n_steps = 0  # env steps collected on this task (its own epsilon schedule)
+        # our batched cores build masks from tables (TeamEnv checks those of other envs itself); others: every step
+        self.check_masks = not isinstance(vec_env, TeamVecEnv)
 
 
 class MATTAR(RepresentationMixin, BaseAlgorithm):
@@ -206,16 +256,6 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             support_multi_env=True,
             seed=seed,
         )
-        if task_rep not in TASK_REPS:
-            raise ValueError(f"task_rep must be one of {TASK_REPS}, got {task_rep!r}")
-        if update_schedule not in UPDATE_SCHEDULES:
-            raise ValueError(f"update_schedule must be one of {UPDATE_SCHEDULES}, got {update_schedule!r}")
-        if exploration_schedule not in EXPLORATION_SCHEDULES:
-            raise ValueError(f"exploration_schedule must be one of {EXPLORATION_SCHEDULES}, got {exploration_schedule!r}")
-        if not 0.0 <= td_lambda <= 1.0:
-            raise ValueError(f"td_lambda must be in [0, 1], got {td_lambda}")
-        if obs_dtype not in ("float32", "float16"):
-            raise ValueError(f"obs_dtype must be 'float32' or 'float16', got {obs_dtype!r}")
         self.buffer_size = buffer_size
         self.batch_size = batch_size
         self.gamma = gamma
@@ -263,6 +303,9 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         self._gradient_step_debt = 0.0
         self._rollout_index = 0
         self._runners: dict[str, TaskRunner] = {}
+        # what save_checkpoint(extra=...) stored, after load_checkpoint
+        self.checkpoint_extra: dict[str, Any] | None = None
+        self._validate_hyperparameters()
 
         if env is not None:
             extra = list(sources or [])
@@ -272,8 +315,61 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         if _init_setup_model:
             self._setup_model()
 
+    # -- hyperparameter validation -------------------------------------------------------------
+    def _validate_hyperparameters(self) -> None:
+        """Check every public hyperparameter; a ValueError names it, the allowed range and the value.
+
+        Runs in ``__init__`` and again when a model is built or loaded (``_setup_model``), so a
+        saved file with an edited value is refused too. A new constructor knob gets its line here.
+        """
+        check_schedule_or_number(self.learning_rate, "learning_rate")
+        check_int(self.buffer_size, "buffer_size", low=1, what="episodes kept per task")
+        check_int(self.batch_size, "batch_size", low=1, what="episodes sampled per task per update")
+        if self.buffer_size < self.batch_size:
+            raise ValueError(
+                f"buffer_size={self.buffer_size} is smaller than batch_size={self.batch_size}: a buffer could never hold "
+                "a batch, so no update would ever happen; use buffer_size >= batch_size"
+            )
+        check_number(self.gamma, "gamma", 0.0, 1.0, what="the discount factor")
+        check_int(self.target_update_interval, "target_update_interval", low=1, what="episodes between target updates")
+        check_number(self.exploration_initial_eps, "exploration_initial_eps", 0.0, 1.0)
+        check_number(self.exploration_final_eps, "exploration_final_eps", 0.0, 1.0)
+        check_int(self.exploration_steps, "exploration_steps", low=0, what="env steps of the epsilon decay")
+        check_number(self.max_grad_norm, "max_grad_norm", low=0.0, low_open=True, allow_inf=True, what="inf: no clipping")
+        check_number(
+            self.gradient_steps, "gradient_steps", low=0.0, low_open=True, what="updates per collected episode, e.g. 0.5 or 2"
+        )
+        check_int(self.n_envs, "n_envs", low=1, what="parallel copies of each task")
+        check_choice(self.update_schedule, "update_schedule", UPDATE_SCHEDULES)
+        check_choice(self.exploration_schedule, "exploration_schedule", EXPLORATION_SCHEDULES)
+        check_number(self.td_lambda, "td_lambda", 0.0, 1.0, what="0: one-step targets, 1: Monte Carlo returns")
+        check_choice(self.task_rep, "task_rep", TASK_REPS)
+        check_bool(self.use_task_rep, "use_task_rep")
+        check_int(self.task_rep_dim, "task_rep_dim", low=1, what="dimension of z, >= the number of source tasks")
+        check_int(self.repr_steps, "repr_steps", low=1, what="random-policy steps per source task in phase 1")
+        check_number(self.lambda1, "lambda1", low=0.0, what="weight of the observation error")
+        check_number(self.lambda2, "lambda2", low=0.0, what="weight of the reward error")
+        check_number(self.lambda_h, "lambda_h", what="weight of the entropy of mu; negative spreads mu")
+        check_number(self.lambda_loc, "lambda_loc", low=0.0, what="weight of the locality term")
+        check_int(self.repr_updates, "repr_updates", low=1, what="explainer training steps in phase 1")
+        check_int(self.repr_batch_size, "repr_batch_size", low=1, what="transitions per source task per step")
+        check_number(self.repr_learning_rate, "repr_learning_rate", low=0.0, low_open=True)
+        check_int(self.adapt_updates, "adapt_updates", low=1, what="optimisation steps on mu")
+        check_number(self.adapt_learning_rate, "adapt_learning_rate", low=0.0, low_open=True)
+        check_optional_dict(self.explainer_kwargs, "explainer_kwargs")
+        check_choice(self.obs_dtype, "obs_dtype", ("float32", "float16"))
+        if self.vec_env_cls is not None and not (isinstance(self.vec_env_cls, type) and issubclass(self.vec_env_cls, VecEnv)):
+            raise ValueError(f"vec_env_cls must be a VecEnv class (e.g. SubprocVecEnv) or None, got {self.vec_env_cls!r}")
+        check_optional_dict(self.env_kwargs, "env_kwargs")
+        check_optional_dict(self.policy_kwargs, "policy_kwargs")
+        check_int(self._stats_window_size, "stats_window_size", low=1, what="episodes averaged in the statistics")
+        check_int(self.verbose, "verbose", low=0, high=2)
+        if self.seed is not None:
+            check_int(self.seed, "seed", low=0)
+
     # -- setup ---------------------------------------------------------------------------------
     def _setup_model(self) -> None:
+        self._validate_hyperparameters()
         if self.model_layout is None:
             raise ValueError("MATTAR has no task: give it source tasks (env=...) before building the networks")
         self._setup_lr_schedule()
@@ -329,7 +425,9 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             info = self.task_registry.get(task_id) or self._new_source(task_id, layout)
             info.layout, info.episode_limit = layout, task_episode_limit(vec_env)
             self.task_registry[task_id] = info
-            buffer = EpisodeBuffer(layout, info.episode_limit, self.buffer_size, vec_env.num_envs, np.dtype(self.obs_dtype))
+            buffer = EpisodeBuffer(
+                layout, info.episode_limit, self.buffer_size, vec_env.num_envs, np.dtype(self.obs_dtype), task_id=task_id
+            )
             runners[task_id] = TaskRunner(info, vec_env, buffer, self._stats_window_size)
         self._runners = runners
         first = next(iter(runners.values()))
@@ -404,7 +502,8 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         """Register (or update) a non-source task with its representation z (used by ``adapt``)."""
         z = np.asarray(z, dtype=np.float32).reshape(-1)
         if z.shape != (self.task_rep_dim,):
-            raise ValueError(f"z must have shape ({self.task_rep_dim},), got {z.shape}")
+            raise ValueError(f"z must have shape ({self.task_rep_dim},) (task_rep_dim), got {z.shape}")
+        check_finite_array(z, f"z of task {task_id!r}")
         old = self.task_registry.get(task_id)
         if old is not None and old.is_source:
             raise ValueError(f"task {task_id!r} is a source task; its z is fixed")
@@ -465,6 +564,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         :param env: train on these tasks from now on (see :meth:`set_env`; e.g. fine-tuning an adapted
             task with its z fixed).
         """
+        check_int(total_timesteps, "total_timesteps", low=0, what="env steps to collect")
         if env is not None:
             self.set_env(env)
         if not self._runners:
@@ -482,15 +582,16 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         try:
             while self.num_timesteps < total_timesteps:
                 runner = runners[self._rollout_index % len(runners)]
-                self._rollout_index += 1
                 n_episodes = self._collect_rollout(runner, callback)
                 if n_episodes is None:
                     break
+                # counted once complete: at a rollout start every counter describes finished work (checkpoints)
+                self._rollout_index += 1
                 self._after_episodes(n_episodes, runner)
                 if log_interval and self._rollout_index % log_interval == 0:
                     self.dump_logs()
-        except KeyboardInterrupt:
-            # an interrupted step may have left an env half-stepped: restart all running episodes
+        except (KeyboardInterrupt, NonFiniteError, TaskContractError):
+            # an interrupted step may have left an env half-stepped, a bad one was not stored: restart all running episodes
             for runner in runners:
                 runner.last_obs = None
             self._last_obs = None
@@ -531,6 +632,8 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
                 self._rng,
             )
             new_obs, rewards, dones, infos = vec_env.step(actions)
+            if runner.check_masks and not mask_values_ok(new_obs["action_mask"]):
+                check_mask(new_obs["action_mask"], f"task {runner.info.task_id!r}: action_mask", exc=TaskContractError)
             self.num_timesteps += n_envs
             runner.n_steps += n_envs
             done_idx = np.flatnonzero(dones)
@@ -593,7 +696,8 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         :param batch_size: episodes per task per update (default ``batch_size``).
         :param task_ids: the tasks whose buffers feed every update (default: every training task).
         """
-        batch_size = batch_size or self.batch_size
+        check_int(gradient_steps, "gradient_steps", low=0, what="updates to run")
+        batch_size = self.batch_size if batch_size is None else check_int(batch_size, "batch_size", low=1)
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         chosen = self._runners.values() if task_ids is None else [self._runner(k) for k in task_ids]
@@ -604,14 +708,18 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         losses, q_taken = [], []
         for _ in range(gradient_steps):
             loss = th.zeros((), device=self.device)
+            group_losses = []
             for group, z in zip(groups, z_groups, strict=True):
                 batch = concat_batches([runner.buffer.sample(batch_size, self._rng) for runner in group])
                 group_loss, q_mean = self._td_loss(batch, group[0].info.layout, z, n_tasks=len(group))
                 loss = loss + group_loss
+                group_losses.append(group_loss)
                 q_taken.append(q_mean)
             self.policy.optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+            grad_norm = th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+            # before the step: a non-finite loss or gradient never reaches the parameters
+            self._check_update(loss, grad_norm, group_losses, groups)
             self.policy.optimizer.step()
             losses.append(loss.detach())
         self._n_updates += gradient_steps
@@ -619,6 +727,21 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", th.stack(losses).mean().item())
         self.logger.record("train/q_taken_mean", th.stack(q_taken).mean().item())
+
+    def _check_update(
+        self, loss: th.Tensor, grad_norm: th.Tensor, group_losses: list[th.Tensor], groups: list[list[TaskRunner]]
+    ) -> None:
+        """Raise if the TD loss or its gradient is NaN / infinite (one scalar sync per update)."""
+        if bool(th.isfinite(loss + grad_norm)):
+            return
+        self.policy.optimizer.zero_grad(set_to_none=True)
+        where = f"at update {self._n_updates + 1}"
+        if not th.isfinite(loss):
+            pairs = zip(group_losses, groups, strict=True)
+            bad = [r.info.task_id for part, group in pairs if not th.isfinite(part) for r in group]
+            check_finite_loss(float(loss), "TD loss", f"{where} (tasks {bad})")
+        tasks = [r.info.task_id for group in groups for r in group]
+        check_finite_loss(float(grad_norm), "gradient norm of the TD loss", f"{where} (tasks {tasks})")
 
     def _group_z(self, group: list[TaskRunner], batch_size: int) -> th.Tensor | None:
         """Per-sample z ``[len(group) * batch_size, m]`` for a batch that stacks the group's tasks in order."""
@@ -732,14 +855,10 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             )
         vectorized = obs.ndim == 3
         obs = obs.reshape(-1, layout.n_agents, layout.obs_dim)
-        mask = np.asarray(observation["action_mask"]).astype(bool).reshape(obs.shape[0], layout.n_agents, -1)
-        if mask.shape[-1] != layout.n_actions:
-            raise ValueError(
-                f"action_mask has {mask.shape[-1]} actions per agent, task {info.task_id!r} has {layout.n_actions}"
-            )
+        mask = self._checked_inputs(obs, observation["action_mask"], layout, info.task_id)
         n = obs.shape[0]
         hidden = self._hidden_from_state(state, n, layout.n_agents, episode_start)
-        z_used = self.task_z(info.task_id) if z is None else z
+        z_used = self.task_z(info.task_id) if z is None else self._checked_z(z)
         actions, hidden = self.policy.act(
             th.as_tensor(obs, device=self.device),
             th.as_tensor(mask, device=self.device),
@@ -751,6 +870,28 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         )
         next_state = hidden.view(n, layout.n_agents, -1).cpu().numpy()
         return (actions if vectorized else actions[0]), next_state
+
+    def _checked_inputs(self, obs: np.ndarray, action_mask: Any, layout: EntityLayout, task_id: str | None) -> np.ndarray:
+        """Check observations ``[N, n_agents, obs_dim]`` and the action mask; return the mask as bool ``[N, n, A]``."""
+        name = "observation" if task_id is None else f"task {task_id!r}: observation"
+        check_finite_array(obs, f"{name} 'obs'", agent_axis=1)
+        mask = np.asarray(action_mask)
+        if mask.size != obs.shape[0] * layout.n_agents * layout.n_actions:
+            raise ValueError(
+                f"action_mask has shape {mask.shape}, expected [{obs.shape[0]}, {layout.n_agents}, {layout.n_actions}] "
+                f"(teams, agents, actions) for observations of shape {obs.shape}"
+            )
+        mask = mask.reshape(obs.shape[0], layout.n_agents, layout.n_actions)
+        check_mask(mask, f"{name} 'action_mask'")
+        return mask.astype(bool)
+
+    def _checked_z(self, z: Any) -> np.ndarray:
+        """A task representation given by the caller: shape ``(task_rep_dim,)``, finite."""
+        z = np.asarray(z, dtype=np.float32)
+        if z.shape != (self.task_rep_dim,):
+            raise ValueError(f"z must have shape ({self.task_rep_dim},) (task_rep_dim), got {z.shape}")
+        check_finite_array(z, "z")
+        return z
 
     def _hidden_from_state(
         self, state: np.ndarray | None, n: int, n_agents: int, episode_start: np.ndarray | None
@@ -783,11 +924,15 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         :param deterministic: greedy actions (else epsilon-greedy with ``exploration_final_eps``).
         :param task_id: registry entry to use (default: the env's own task id).
         :param z: representation to feed instead of the registry's.
-        :param n_envs: parallel copies (default ``min(n_episodes, 8)``; ignored for a VecEnv).
+        :param n_envs: parallel copies (default ``min(n_episodes, 8)``, 1 for an env instance that cannot be copied;
+            ignored for a VecEnv).
         :param seed: seed of the evaluation envs.
         :return: ``{"success_rate", "mean_return", "std_return", "mean_length", "n_episodes"}``; for a list,
             ``{"per_task": {id: that dict}, "success_rate", "mean_return", "mean_length"}`` (means over tasks).
         """
+        check_int(n_episodes, "n_episodes", low=1, what="episodes per task")
+        if n_envs is not None:
+            check_int(n_envs, "n_envs", low=1, what="parallel copies")
         if isinstance(env, (list, tuple)):
             per_task = {}
             for k, task in enumerate(env):
@@ -796,7 +941,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             keys = ("success_rate", "mean_return", "mean_length")
             return {"per_task": per_task, **{k: float(np.mean([r[k] for r in per_task.values()])) for k in keys}}
         owned = not isinstance(env, VecEnv)
-        vec_env = self._make_vec_env(env, n_envs=n_envs or min(n_episodes, 8), seed=seed)
+        vec_env = self._make_vec_env(env, n_envs=n_envs or (min(n_episodes, 8) if can_copy(env) else 1), seed=seed)
         try:
             task_id = task_id or task_id_of(env, vec_env, default="")
             if z is None and not self.use_task_rep and task_id not in self.task_registry:
@@ -867,12 +1012,13 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             return self.predict(obs, state, starts, deterministic, task_id=task_id, z=z)
         # an env outside the registry: act with the given z and the env's own layout
         n = obs["obs"].shape[0]
+        mask = self._checked_inputs(np.asarray(obs["obs"], dtype=np.float32), obs["action_mask"], layout, None)
         hidden = self._hidden_from_state(state, n, layout.n_agents, starts)
         actions, hidden = self.policy.act(
             th.as_tensor(obs["obs"], dtype=th.float32, device=self.device),
-            th.as_tensor(obs["action_mask"], device=self.device).bool(),
+            th.as_tensor(mask, device=self.device),
             layout,
-            self._z_tensor(z, n),
+            self._z_tensor(self._checked_z(z), n),
             hidden,
             epsilon=0.0 if deterministic else self.exploration_final_eps,
             rng=self._rng,
@@ -888,7 +1034,29 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
                 runner.vec_env.seed(self.seed + 1000 * k)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_runners", "_rng", "_source_data", "explainer"]
+        return [*super()._excluded_save_params(), "_runners", "_rng", "_source_data", "explainer", "checkpoint_extra"]
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """Save the model in SB3's zip format; this package's fields are plain JSON data (no pickle).
+
+        SB3's own non-JSON fields are written SB3's way (so its tools read the file) and as plain
+        twins, from which :meth:`load` rebuilds them without unpickling; see
+        :mod:`sb3_mattar.mattar.saving`.
+
+        :param path: file or file-like object.
+        :param exclude: attributes not to save, besides the default ones.
+        :param include: attributes to save even though they are excluded by default.
+        """
+        excluded = (set(exclude or ()) | set(self._excluded_save_params())) - set(include or ())
+        state_dicts, torch_variables = self._get_torch_save_params()
+        excluded |= {name.split(".")[0] for name in state_dicts + torch_variables}
+        data = encode_save_data(self, {k: v for k, v in self.__dict__.items() if k not in excluded})
+        save_to_zip_file(path, data=data, params=self.get_parameters(), pytorch_variables={})
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "policy.optimizer"]
@@ -905,39 +1073,107 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
         force_reset: bool = True,
+        allow_pickle: bool = False,
         **kwargs: Any,
     ) -> SelfMATTAR:
-        """Load a model; ``env`` (one task or a list, any team size of the family) makes it trainable again."""
+        """Load a model without unpickling anything; ``env`` (one task or a list, any team size of the
+        family) makes it trainable again.
+
+        SB3's loader unpickles every field it could not store as JSON (``policy_class``, the spaces,
+        ``lr_schedule``, and ``learning_rate`` / ``policy_kwargs`` when they hold functions or
+        classes), so a crafted file could run code. Here those fields are rebuilt from the plain
+        data this package saves beside them and passed to SB3 as ``custom_objects``; a file with
+        any other pickled field is refused (:class:`~sb3_mattar.mattar.saving.UnsafeModelFileError`,
+        naming the fields) unless ``custom_objects`` gives their values or ``allow_pickle=True``
+        says the file is trusted. Weights are read with ``torch.load(weights_only=True)``. Files
+        saved before this format pickled the task registry: they load only with ``allow_pickle=True``
+        (save them again to convert them). The loaded hyperparameters are validated.
+
+        :param path: the model file (or a file-like object).
+        :param env: the training tasks to train on further (None: prediction, evaluation, adapt).
+        :param device: torch device.
+        :param custom_objects: values that replace fields of the file (never unpickled).
+        :param print_system_info: print the saving and current systems' versions.
+        :param force_reset: unused (a loaded model always starts new episodes).
+        :param allow_pickle: unpickle the fields that have no plain form; only for files you trust.
+        :param kwargs: attributes to set on the loaded model (as SB3's ``load``).
+        """
+        safe_objects = safe_load_arguments(cls, path, custom_objects, allow_pickle, kwargs)
         model = super().load(
-            path, env=None, device=device, custom_objects=custom_objects, print_system_info=print_system_info, **kwargs
+            path, env=None, device=device, custom_objects=safe_objects, print_system_info=print_system_info, **kwargs
         )
+        model.__dict__.pop(PLAIN_KEY, None)
         model._runners = {}
         model._source_data = {}
         if env is not None:
             model.set_env(env)
         return model
 
+    # -- buffers and checkpoints ------------------------------------------------------------------
+    @property
+    def replay_buffer(self) -> dict[str, EpisodeBuffer] | None:
+        """Training task id -> its episode buffer (None without training tasks).
+
+        SB3's ``CheckpointCallback(save_replay_buffer=True)`` looks for this attribute, then calls
+        :meth:`save_replay_buffer`.
+        """
+        return {task_id: runner.buffer for task_id, runner in self._runners.items()} or None
+
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """Save every training task's episode buffer (one pickle: task id -> arrays, position)."""
-        payload = {k: {"data": r.buffer.data, "pos": r.buffer.pos, "full": r.buffer.full} for k, r in self._runners.items()}
-        save_to_pkl(path, payload, self.verbose)
+        """Save every training task's finished episodes: one zip of JSON metadata and ``.npy`` arrays (no pickle).
+
+        A path is written atomically (a temporary file in the same folder, then ``os.replace``).
+        """
+        save_buffers(self, path)
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """Load buffers saved by :meth:`save_replay_buffer` into the training tasks with the same ids."""
-        payload = load_from_pkl(path, self.verbose)
-        for task_id, saved in payload.items():
-            if task_id not in self._runners:
-                warnings.warn(f"replay buffer of task {task_id!r} skipped: it is not a training task of this model")
-                continue
-            buffer = self._runners[task_id].buffer
-            for key, arr in saved["data"].items():
-                if buffer.data[key].shape != arr.shape:
-                    raise ValueError(
-                        f"replay buffer of task {task_id!r}: {key} has shape {arr.shape}, "
-                        f"this model's buffer {buffer.data[key].shape}"
-                    )
-                buffer.data[key][...] = arr
-            buffer.pos, buffer.full = saved["pos"], saved["full"]
+        """Load buffers saved by :meth:`save_replay_buffer` into the training tasks with the same ids.
+
+        Nothing is unpickled. The metadata is checked first (layout, episode limit, position within
+        the saved size, the ``full`` flag, array shapes and dtypes, actions in range, finite values);
+        a task id the model does not train on is skipped with a warning. With a different
+        ``buffer_size`` the most recent episodes that fit are kept.
+
+        :raise CheckpointError: (a ValueError) naming the task and field that does not fit.
+        """
+        load_buffers(self, path)
+
+    def save_checkpoint(self, path: str | pathlib.Path, extra: dict[str, Any] | None = None) -> pathlib.Path:
+        """Save a checkpoint that :meth:`load_checkpoint` resumes exactly: the model (as :meth:`save`), every
+        training task's episode buffer and running episodes, the counters, episode statistics and random states.
+
+        The file is written to a temporary name in the same folder and moved into place atomically.
+        Called between rollouts (as :class:`~sb3_mattar.mattar.checkpoint.MATTARCheckpointCallback`
+        does), resuming repeats the uninterrupted run step for step on our batched task families;
+        envs that cannot save their state (DummyVecEnv of PettingZoo envs, SMAX) start new episodes.
+        See :mod:`sb3_mattar.mattar.checkpoint` for the contents.
+
+        :param path: the file (``.zip`` added when it has no suffix).
+        :param extra: JSON-able data of the caller's, given back as ``model.checkpoint_extra`` on loading.
+        :return: the path written.
+        """
+        return save_checkpoint(self, path, extra)
+
+    @classmethod
+    def load_checkpoint(
+        cls: type[SelfMATTAR],
+        path: str | pathlib.Path,
+        env: Any = None,
+        device: th.device | str = "auto",
+        **kwargs: Any,
+    ) -> SelfMATTAR:
+        """Load a :meth:`save_checkpoint` file ready to go on training.
+
+        Continue a run of ``total`` steps with
+        ``model.learn(total - model.num_timesteps, reset_num_timesteps=False)``.
+
+        :param path: the checkpoint file.
+        :param env: the training tasks, in the checkpoint's order or any order (default: rebuilt from
+            their ids, which works for ``mattar/`` and other registered gymnasium ids).
+        :param device: torch device.
+        :param kwargs: passed on to :meth:`load`.
+        """
+        return load_checkpoint(cls, path, env=env, device=device, **kwargs)
 
 
 def _with_terminal_obs(
