@@ -76,33 +76,20 @@ def run_name(args: argparse.Namespace) -> str:
 
 # -- checkpoints -------------------------------------------------------------------------------------
 def save_checkpoint(model: Any, folder: str, state: dict[str, Any]) -> None:
-    """Model (policy, optimizer, targets, explainer), every task's buffer and the run's state, each atomically."""
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, "model.tmp.zip")
-    model.save(tmp)
-    os.replace(tmp, os.path.join(folder, "model.zip"))
-    tmp = os.path.join(folder, "buffers.tmp.pkl")
-    model.save_replay_buffer(tmp)
-    os.replace(tmp, os.path.join(folder, "buffers.pkl"))
-    runners = {k: {"n_steps": r.n_steps, "n_episodes": r.n_episodes} for k, r in model._runners.items()}
-    _write_json(os.path.join(folder, "state.json"), {**state, "runners": runners})
+    """MATTAR's own checkpoint (model, optimizer, targets, explainer, every task's buffer, running episodes,
+    counters and RNG states, written atomically) with the run's state (spec, curve, wall-clock) inside."""
+    model.save_checkpoint(os.path.join(folder, "checkpoint.zip"), extra=state)
 
 
 def load_checkpoint(folder: str, sources: list[str]) -> tuple[Any, dict[str, Any]] | None:
-    """The model and run state saved in ``folder``, or None when there is no complete checkpoint."""
+    """The model and run state saved in ``folder``, or None when there is no checkpoint yet."""
     from sb3_mattar import MATTAR
 
-    paths = [os.path.join(folder, name) for name in ("model.zip", "buffers.pkl", "state.json")]
-    if not all(os.path.exists(p) for p in paths):
+    path = os.path.join(folder, "checkpoint.zip")
+    if not os.path.exists(path):
         return None
-    with open(paths[2]) as f:
-        state = json.load(f)
-    model = MATTAR.load(paths[0], env=sources)
-    model.load_replay_buffer(paths[1])
-    for task_id, counts in state["runners"].items():
-        model._runners[task_id].n_steps = counts["n_steps"]
-        model._runners[task_id].n_episodes = counts["n_episodes"]
-    return model, state
+    model = MATTAR.load_checkpoint(path, env=sources)
+    return model, model.checkpoint_extra
 
 
 # -- one run -----------------------------------------------------------------------------------------
