@@ -9,6 +9,11 @@ were measured on) and ``mattar/Spread-4-v0``.
     python benchmarks/train_throughput.py --threads 1 2  # and two (slow when the machine is shared)
     python benchmarks/train_throughput.py --steps 20000 --threads 1
     python benchmarks/train_throughput.py --threads 1 --compare-with /tmp/base --rounds 3
+    python benchmarks/train_throughput.py --tasks --source-sets spread gather   # only the four-source sets
+
+The four-source sets (Spread and Gather 2/4/7/9, the paper's Tables 4 and 5) report ms per update on each
+task's own batch (the default ``update_schedule="per_task"``), ms per summed update (``"summed"``: a batch of
+every source) and env-steps/s in ``learn()`` at 1 and 0.25 updates per episode.
 
 ``--compare-with DIR`` runs the same measurement on another copy of the package (``DIR`` holds its
 ``sb3_mattar/``, e.g. ``git archive HEAD~3 sb3_mattar | tar -x -C DIR``) in subprocesses that
@@ -35,6 +40,11 @@ from _common import save_json  # noqa: E402  (the benchmarks folder)
 from sb3_mattar import MATTAR
 
 TASKS = ("mattar/MPESpread-3-v0", "mattar/MPE2Spread-3-v0", "mattar/Spread-4-v0")
+# the paper's four-source sets (Tables 4 and 5): what a transfer benchmark run trains on
+SOURCE_SETS = {
+    "spread": [f"mattar/Spread-{n}-v0" for n in (2, 4, 7, 9)],
+    "gather": [f"mattar/Gather-{n}-v0" for n in (2, 4, 7, 9)],
+}
 
 
 def measure(task: str, threads: int, steps: int, n_envs: int, n_updates: int, seed: int = 0) -> dict:
@@ -70,6 +80,42 @@ def measure(task: str, threads: int, steps: int, n_envs: int, n_updates: int, se
     }
 
 
+def measure_sources(family: str, threads: int, steps: int, n_envs: int, n_updates: int, seed: int = 0) -> dict:
+    """The four-source workload: ms per update on each task's own batch (``update_schedule="per_task"``),
+    ms per summed update (one batch of every source), and env-steps/s in ``learn()`` at 1 and 0.25 updates
+    per episode. No phase 1 (``use_task_rep=False``): it is not what this measures."""
+    th.set_num_threads(threads)
+    tasks = SOURCE_SETS[family]
+    out: dict = {"family": family, "tasks": tasks, "torch_threads": threads, "n_envs": n_envs}
+    # fill every buffer past one batch without updating (the batch cannot be sampled yet)
+    model = MATTAR("PINPolicy", tasks, use_task_rep=False, n_envs=n_envs, batch_size=10**6, buffer_size=200, seed=seed)
+    limit = max(model.get_task(t).episode_limit for t in tasks)
+    model.learn(40 * len(tasks) * limit)
+    per_task = {}
+    for task in tasks:
+        model.train(1, batch_size=32, task_ids=[task])
+        start = time.perf_counter()
+        model.train(n_updates, batch_size=32, task_ids=[task])
+        per_task[task] = round((time.perf_counter() - start) / n_updates * 1000, 1)
+    start = time.perf_counter()
+    model.train(max(1, n_updates // 4), batch_size=32)
+    out["ms_per_update_per_task"] = per_task
+    out["ms_per_update_mean_over_tasks"] = round(sum(per_task.values()) / len(per_task), 1)
+    out["ms_per_summed_update"] = round((time.perf_counter() - start) / max(1, n_updates // 4) * 1000, 1)
+    for ratio in (1.0, 0.25):
+        model.batch_size, model.gradient_steps = 32, ratio
+        before_steps, before_updates = model.num_timesteps, model._n_updates
+        start = time.perf_counter()
+        model.learn(steps, reset_num_timesteps=False)
+        elapsed = time.perf_counter() - start
+        out[f"learn_gradient_steps_{ratio}"] = {
+            "env_steps_per_s": round((model.num_timesteps - before_steps) / elapsed, 1),
+            "updates": model._n_updates - before_updates,
+            "seconds": round(elapsed, 1),
+        }
+    return out
+
+
 def measure_elsewhere(package_dir: str, task: str, threads: int, args: argparse.Namespace) -> dict:
     """``measure`` in a subprocess that imports ``sb3_mattar`` from ``package_dir``."""
     code = (
@@ -94,7 +140,10 @@ def _print(label: str, r: dict) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tasks", nargs="+", default=list(TASKS))
+    parser.add_argument("--tasks", nargs="*", default=list(TASKS))
+    parser.add_argument(
+        "--source-sets", nargs="*", default=list(SOURCE_SETS), help="four-source sets to measure (default: %(default)s)"
+    )
     parser.add_argument("--threads", nargs="+", type=int, default=[1], help="torch thread counts to measure (e.g. 1 2)")
     parser.add_argument("--steps", type=int, default=10_000, help="env steps timed inside learn()")
     parser.add_argument("--n-envs", type=int, default=8)
@@ -128,6 +177,18 @@ def main() -> None:
                     )
                     c = comparisons[-1]
                     print(f"          speedup: {c['speedup_env_steps_per_s']}x env-steps/s, {c['speedup_update']}x per update")
+    source_sets = []
+    for family in args.source_sets:
+        for threads in args.threads:
+            r = measure_sources(family, threads, args.steps, args.n_envs, max(2, args.updates // 10))
+            source_sets.append(r)
+            print(
+                f"{family} 2/4/7/9 threads={threads}: {r['ms_per_update_per_task']} ms per per-task update "
+                f"(mean {r['ms_per_update_mean_over_tasks']}), {r['ms_per_summed_update']} ms per summed update; "
+                f"learn(): {r['learn_gradient_steps_1.0']['env_steps_per_s']} env-steps/s at 1 update/episode, "
+                f"{r['learn_gradient_steps_0.25']['env_steps_per_s']} at 0.25",
+                flush=True,
+            )
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     payload = {
         "benchmark": "train_throughput",
@@ -135,6 +196,7 @@ def main() -> None:
         "torch": th.__version__,
         "settings": {"batch_size": 32, "gradient_steps_per_episode": 1.0, "agent": "GRU 64", "steps": args.steps},
         "results": results,
+        "source_sets": source_sets,
     }
     if comparisons:
         payload["baseline"] = args.compare_with
