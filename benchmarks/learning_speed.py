@@ -172,13 +172,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 print(json.dumps(point), flush=True)
                 self.t0 += time.perf_counter() - pause  # evaluation time is not training time
                 self.next_eval = self.num_timesteps + args.eval_every
+            return self.wall() < args.max_wall_s
+
+        def _on_rollout_start(self) -> None:
+            # at a rollout start every counter describes finished work: a resumed run repeats the uninterrupted one
             if time.perf_counter() - self.last_ckpt >= args.checkpoint_every:
                 pause = time.perf_counter()
                 state["train_wall_s"] = self.wall()
                 save_checkpoint(model, folder, state)
                 self.last_ckpt = time.perf_counter()
                 self.t0 += self.last_ckpt - pause
-            return self.wall() < args.max_wall_s
 
     curve = Curve()
     remaining = args.steps - model.num_timesteps

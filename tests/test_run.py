@@ -302,3 +302,13 @@ def test_sources_added_later_stay_orthonormal_without_a_seed():
     zs = np.stack([model.get_task(t).z for t in model.source_task_ids])
     assert zs.shape == (3, 32)
     np.testing.assert_allclose(zs @ zs.T, np.eye(3), atol=1e-5)
+
+
+def test_a_learning_rate_schedule_advances_with_training():
+    """SB3's schedules read the remaining progress; learn() must update it, or a schedule stays at its start."""
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", learning_rate=lambda progress: 1e-3 * progress, **FAST)
+    model.learn(600)
+    lr = model.policy.optimizer.param_groups[0]["lr"]
+    # the last rollout ends past total_timesteps: the remaining progress stops at 0, never below
+    assert 0.0 <= model._current_progress_remaining < 0.5
+    assert 0.0 <= lr < 0.5e-3

@@ -587,6 +587,10 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
                     break
                 # counted once complete: at a rollout start every counter describes finished work (checkpoints)
                 self._rollout_index += 1
+                # the learning-rate schedule reads the remaining progress (SB3's convention: 1 -> 0); a rollout
+                # ends past total_timesteps (it finishes its episodes), so clamp: a negative rate would ascend
+                self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+                self._current_progress_remaining = max(0.0, self._current_progress_remaining)
                 self._after_episodes(n_episodes, runner)
                 if log_interval and self._rollout_index % log_interval == 0:
                     self.dump_logs()
