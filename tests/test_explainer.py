@@ -12,8 +12,11 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_mattar.common.layout import EntityGroup, LayoutError
 from sb3_mattar.mattar.explainer import (
+    ExplainerHistory,
     RepresentationExplainer,
     TransitionData,
+    _Attention,
+    _tokens,
     collect_random_transitions,
     infer_task_representation,
     prediction_error,
@@ -170,6 +173,63 @@ def test_task_batched_loss_equals_per_task_loss():
     th.testing.assert_close(together[1], explainer.loss(b.batch(idx), zs[1], reduce=False))
 
 
+def test_folded_attention_equals_the_plain_one():
+    # keys and values folded into the query and the output: the same function and the same gradients
+    th.manual_seed(0)
+    attention = _Attention(16, 4)
+    for layer in (attention.q, attention.k, attention.v):
+        th.nn.init.normal_(layer.bias)  # the key bias must drop out of the softmax, the value bias pass through
+    query = th.randn(5, 3, 16, requires_grad=True)
+    tokens = th.randn(5, 3, 7, 16, requires_grad=True)
+    outputs, grads = [], []
+    for fold in (True, False):
+        out = attention(query, tokens, fold=fold)
+        weights = th.randn_like(out, generator=th.Generator().manual_seed(1))
+        grads.append(th.autograd.grad((out * weights).sum(), [query, tokens, attention.q.weight, attention.v.weight]))
+        outputs.append(out)
+    th.testing.assert_close(outputs[0], outputs[1], rtol=1e-5, atol=1e-6)
+    for folded, plain in zip(*grads, strict=True):
+        th.testing.assert_close(folded, plain, rtol=1e-4, atol=1e-6)
+    assert not th.allclose(outputs[0], attention(query, tokens[..., :3, :])), "the tokens must matter"
+
+
+def test_loss_equals_the_plain_computation_from_predict():
+    # the loss compares predicted changes with (target - current) formed outside the graph: the same value
+    # as the paper's squared error of the absolute predictions, here where every token exists and every agent lives
+    th.manual_seed(0)
+    data = _targets_data(3, 64)
+    explainer = RepresentationExplainer(data.layout, task_rep_dim=8, embed_dim=16)
+    z = orthonormal_representations(1, 8, seed=2)[0]
+    batch = {
+        k: v + (1.0 if k in ("obs", "state", "next_obs", "next_state") else 0) for k, v in data.batch(np.arange(24)).items()
+    }
+    preds = explainer.predict(batch, data.layout, z)
+    targets = _tokens(batch["next_obs"], batch["next_state"], data.layout)
+    obs_types = [t for t in targets if t == "own" or t.startswith("obs:")]
+    state_types = [t for t in targets if t.startswith("state:")]
+    e_obs = sum((preds[t] - targets[t]).pow(2).sum(-1).reshape(24, 3, -1).sum(-1) for t in obs_types)
+    e_obs = e_obs / sum(1 if t == "own" else targets[t].shape[-2] for t in obs_types)
+    e_state = sum((preds[t] - targets[t]).pow(2).sum(-1).sum(-1) for t in state_types)
+    e_state = e_state / sum(targets[t].shape[-2] for t in state_types)
+    e_reward = (preds["reward"] - batch["reward"].unsqueeze(-1)).pow(2)
+    plain = (e_state + 1.0 * e_obs + 10.0 * e_reward).mean(-1)
+    th.testing.assert_close(explainer.loss(batch, z, reduce=False), plain, rtol=1e-5, atol=1e-6)
+
+
+def test_own_state_flag_moves_only_each_agents_own_state_token():
+    th.manual_seed(0)
+    data = _targets_data(3, 16)
+    explainer = RepresentationExplainer(data.layout, task_rep_dim=8, embed_dim=16)
+    z = orthonormal_representations(1, 8, seed=0)[0]
+    batch = data.batch(np.arange(16))
+    with th.no_grad():
+        before = explainer.predict(batch, data.layout, z)["state:agent"]  # [B, agent j, token k, w]
+        explainer.own_state_flag.normal_()
+        after = explainer.predict(batch, data.layout, z)["state:agent"]
+    moved = (after - before).abs().sum(-1) > 0
+    assert moved.any(dim=0).equal(th.eye(3, dtype=th.bool)), "the flag must reach token j of agent j, and nothing else"
+
+
 def test_z_differs_and_gradient_reaches_mu():
     th.manual_seed(0)
     data = _targets_data(3, 64)
@@ -202,6 +262,47 @@ def test_train_explainer_learns_logs_and_is_deterministic(tmp_path):
         train_explainer(explainer, datasets, {"a": zs["a"]}, n_updates=1)
     with pytest.raises(ValueError, match="zs\\['a'\\] has shape"):
         train_explainer(explainer, datasets, {"a": np.zeros(3), "b": zs["b"]}, n_updates=1)
+
+
+def test_early_stopping_on_a_converged_validation_loss(tmp_path):
+    datasets = {"a": _targets_data(2, 400, seed=0), "b": _targets_data(4, 400, seed=1)}
+    held_out = {"a": _targets_data(2, 200, seed=5), "b": _targets_data(4, 200, seed=6)}
+    zs = dict(zip(datasets, orthonormal_representations(2, 8, seed=0), strict=True))
+    runs = {}
+    for name, patience, min_delta in (("never", None, 0.01), ("impatient", 1, 10.0)):
+        th.manual_seed(0)
+        explainer = RepresentationExplainer(datasets["a"].layout, task_rep_dim=8, embed_dim=16)
+        logger = Logger(str(tmp_path / name), output_formats=[])
+        runs[name] = train_explainer(
+            explainer,
+            datasets,
+            zs,
+            40,
+            batch_size=32,
+            seed=0,
+            eval_data=held_out,
+            eval_interval=10,
+            patience=patience,
+            min_delta=min_delta,
+            logger=logger,
+        )
+    never, impatient = runs["never"], runs["impatient"]
+    assert isinstance(never, ExplainerHistory) and dict(never) == never.train
+    assert (never.n_updates, never.stopped_early) == (40, False)
+    assert [update for update, _ in never.validation] == [10, 20, 30, 40]
+    assert set(never.validation[0][1]) == {"a", "b"}
+    # an improvement of 1000% is never seen: the second evaluation stops it
+    assert (impatient.n_updates, impatient.stopped_early) == (20, True)
+    assert impatient.train["a"] == never.train["a"][:20], "stopping must not change the updates done before it"
+    assert never.best_validation is not None and never.best_validation[0] in (10, 20, 30, 40)
+    with pytest.raises(ValueError, match="needs validation data"):
+        train_explainer(explainer, datasets, zs, 5, patience=2)
+    with pytest.raises(KeyError, match="no validation transitions for \\['b'\\]"):
+        train_explainer(explainer, datasets, zs, 5, eval_data={"a": held_out["a"]})
+    with pytest.raises(ValueError, match="n_updates must be an int >= 0"):
+        train_explainer(explainer, datasets, zs, -1)
+    with pytest.raises(ValueError, match="patience must be an int >= 1"):
+        train_explainer(explainer, datasets, zs, 5, eval_data=held_out, patience=0)
 
 
 def test_logger_receives_per_source_losses(tmp_path):

@@ -19,7 +19,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Mapping
+import time
+import warnings
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -213,7 +215,7 @@ def collect_random_transitions(
     if seed is not None:
         vec_env.seed(seed)
     obs = vec_env.reset()
-    bar = _progress(n_iters, progress_bar, "collecting random transitions")
+    bar = _progress(n_iters * n_envs, progress_bar, f"random-policy steps on {task_id}")
     for it in range(n_iters):
         rows = slice(it * n_envs, (it + 1) * n_envs)
         actions = sample_masked_actions(obs["action_mask"], rng)
@@ -227,7 +229,7 @@ def collect_random_transitions(
             final = infos[i]["terminal_observation"]
             buf["next_obs"][it * n_envs + i], buf["next_state"][it * n_envs + i] = final["obs"], final["state"]
         if bar is not None:
-            bar.update(1)
+            bar.update(n_envs)
     if bar is not None:
         bar.close()
     _check_collected(buf, n_envs, task_id)
@@ -270,10 +272,14 @@ def _env_id(vec_env: VecEnv) -> str:
 
 
 def _progress(total: int, enabled: bool, desc: str) -> Any:
+    """A progress bar as SB3's ``progress_bar=True`` draws it (tqdm with rich), or None when disabled."""
     if not enabled:
         return None
     try:
+        from tqdm import TqdmExperimentalWarning
         from tqdm.rich import tqdm
+
+        warnings.filterwarnings("ignore", category=TqdmExperimentalWarning)
     except ImportError:
         from tqdm import tqdm
     return tqdm(total=total, desc=desc)
@@ -300,20 +306,45 @@ class _Attention(nn.Module):
         self.n_heads = n_heads
         self.q, self.k, self.v = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
 
-    def forward(self, query: th.Tensor, tokens: th.Tensor) -> th.Tensor:
+    def forward(self, query: th.Tensor, tokens: th.Tensor, fold: bool = True) -> th.Tensor:
         """Attend from ``query [..., N, D]`` to ``tokens``, zeros when there are no tokens.
 
         ``tokens [..., N, K, D]``: every query has its own tokens (agent j's observation);
         ``tokens [..., K, D]``: all N queries share them (the state), computed once per sample.
+
+        :param fold: with per-query tokens, fold the key and value maps into the query and the
+            output (:meth:`_folded`, the same function); False computes them token by token.
         """
         if tokens.shape[-2] == 0:
             return th.zeros_like(query)
         shared = tokens.dim() == query.dim()
+        if fold and not shared:
+            return self._folded(query, tokens)
         h, d = self.n_heads, query.shape[-1]
         # [batch, heads, queries, d / h]: a shared set has N queries, an own set one query each
         q = self.q(query).reshape(-1, query.shape[-2] if shared else 1, h, d // h).transpose(1, 2)
         k, v = (f(tokens).reshape(-1, tokens.shape[-2], h, d // h).transpose(1, 2) for f in (self.k, self.v))
         return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(query.shape)
+
+    def _folded(self, query: th.Tensor, tokens: th.Tensor) -> th.Tensor:
+        """Attention over per-query tokens with no key or value map applied to the tokens.
+
+        Head h scores token e_k with ``q_h . (W_kh e_k + b_kh) = (W_kh^T q_h) . e_k + q_h . b_kh``;
+        the last term is the same for every k, so the softmax drops it. Its output is
+        ``sum_k a_k (W_vh e_k + b_vh) = W_vh (sum_k a_k e_k) + b_vh``, as the a_k sum to 1. Both
+        maps then act once per query instead of once per token: with 17 tokens per query (Spread-9)
+        that is 8x fewer multiply-adds in this attention.
+        """
+        h, d = self.n_heads, query.shape[-1]
+        dh = d // h
+        keys = tokens.reshape(-1, 1, tokens.shape[-2], d)  # [M, 1, K, D], M = all queries
+        q = self.q(query).reshape(-1, h, dh).transpose(0, 1)  # [H, M, dh]
+        qk = (q @ self.k.weight.view(h, dh, d)).transpose(0, 1)  # [M, H, D]: W_kh^T q_h
+        # the H heads as H queries of one D-wide head over the raw tokens (keys = values = e_k)
+        pooled = F.scaled_dot_product_attention(qk.unsqueeze(1), keys, keys, scale=dh**-0.5)  # [M, 1, H, D]
+        out = pooled.squeeze(1).transpose(0, 1) @ self.v.weight.view(h, dh, d).transpose(1, 2)  # [H, M, dh]
+        out = out + self.v.bias.view(h, 1, dh)
+        return out.transpose(0, 1).reshape(query.shape)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -482,6 +513,12 @@ class RepresentationExplainer(nn.Module):
             "state:global": [B, N, 1, w], "reward": [B, N]}`` (absolute next values, not changes;
             with a leading ``T`` where z has one).
         """
+        changes = self._changes(batch, layout, z)
+        current = _tokens(batch["obs"], batch["state"], layout)
+        return {t: current[t] + change if t != "reward" else change for t, change in changes.items()}
+
+    def _changes(self, batch: Mapping[str, th.Tensor], layout: EntityLayout, z: th.Tensor | np.ndarray) -> TensorDict:
+        """The forward model's outputs: the predicted *change* of every token, and the reward (see :meth:`predict`)."""
         eta = self.generate(z)
         emb = {t: self.embed[_key(t)](x) for t, x in self._input_tokens(batch, layout).items()}
         own = emb[OWN]
@@ -490,7 +527,6 @@ class RepresentationExplainer(nn.Module):
         h_obs = self.obs_attention(own, _cat([emb[t] for t in obs_types], own))
         h_state = self.state_attention(own, _cat([emb[t] for t in state_types], own[..., 0, :]))
         ctx = self.context(th.cat([own, h_obs, h_state], dim=-1))  # c_j [..., N, D]
-        current = _tokens(batch["obs"], batch["state"], layout)
         preds = {}
         for t, e in emb.items():
             u = self.trunk_ctx[_key(t)](ctx)
@@ -501,8 +537,11 @@ class RepresentationExplainer(nn.Module):
             else:  # state tokens [..., L, D] -> one prediction per agent j [..., N, L, D]
                 feat = self.trunk[_key(t)](e).unsqueeze(-3) + u.unsqueeze(-2)
                 if t == f"state:{layout.agent_state_group}":
-                    feat = feat + th.eye(layout.n_agents, device=feat.device)[..., None] * self.own_state_flag
-            preds[t] = current[t] + _apply_head(F.relu(feat), eta[_key(t)])
+                    # agent j's own state token is token j of the group: only the diagonal (j, j) gets the flag
+                    diagonal = feat.diagonal(dim1=-3, dim2=-2)  # a view [..., D, N]
+                    diagonal += self.own_state_flag.unsqueeze(-1)
+            # feat is a fresh sum that nothing else reads: the ReLU may overwrite it
+            preds[t] = _apply_head(F.relu(feat, inplace=True), eta[_key(t)])
         preds["reward"] = _apply_head(ctx, eta["reward"]).squeeze(-1)
         return preds
 
@@ -563,12 +602,13 @@ class RepresentationExplainer(nn.Module):
         :return: scalar loss, or per-sample losses ``[B]`` (``[T, B]``).
         """
         layout = layout or self.layout
-        preds = self.predict(batch, layout, z)
+        changes = self._changes(batch, layout, z)
         targets = _tokens(batch["next_obs"], batch["next_state"], layout, expand_state=True)
         current = _tokens(batch["obs"], batch["state"], layout, expand_state=True)
         e_obs, n_obs, e_state, n_state = 0.0, 0, 0.0, 0
         for t, target in targets.items():
-            sq = (preds[t] - target).pow(2).sum(-1)
+            # (current + change - target)^2 with the data's part formed once, outside the graph
+            sq = (changes[t] - (target - current[t])).pow(2).sum(-1)
             if t == OWN:
                 e_obs, n_obs = e_obs + sq, n_obs + 1
             elif t.startswith("obs:"):
@@ -579,7 +619,7 @@ class RepresentationExplainer(nn.Module):
         e_obs = e_obs / max(n_obs, 1)
         if isinstance(n_state, th.Tensor):
             e_state = e_state / n_state.clamp(min=1)
-        e_reward = (preds["reward"] - batch["reward"].unsqueeze(-1)).pow(2)
+        e_reward = (changes["reward"] - batch["reward"].unsqueeze(-1)).pow(2)
         per_agent = e_state + lambda1 * e_obs + lambda2 * e_reward
         alive = (batch["obs"].abs().sum(-1) > 0).to(per_agent.dtype)
         per_sample = (per_agent * alive).sum(-1) / alive.sum(-1).clamp(min=1)
@@ -623,6 +663,41 @@ def _per_agent(tokens: th.Tensor, n_agents: int) -> th.Tensor:
 # ------------------------------------------------------------------------------------------------
 # Phase 1: training the explainer on the source tasks
 # ------------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class ExplainerHistory(Mapping):
+    """What :func:`train_explainer` did; reads as ``source id -> training loss of every update``.
+
+    :param train: source id -> the training loss of every update.
+    :param validation: ``(update, {source id: validation loss})`` at every evaluation.
+    :param stopped_early: whether training stopped on a converged validation loss before ``n_updates``.
+    :param seconds: wall-clock time of the training loop.
+    """
+
+    train: dict[str, list[float]]
+    validation: list[tuple[int, dict[str, float]]] = dataclasses.field(default_factory=list)
+    stopped_early: bool = False
+    seconds: float = dataclasses.field(default=0.0, compare=False)
+
+    @property
+    def n_updates(self) -> int:
+        """Updates done."""
+        return len(next(iter(self.train.values()), []))
+
+    @property
+    def best_validation(self) -> tuple[int, dict[str, float]] | None:
+        """The evaluation with the lowest total validation loss, or None without validation data."""
+        return min(self.validation, key=lambda entry: sum(entry[1].values()), default=None)
+
+    def __getitem__(self, task_id: str) -> list[float]:
+        return self.train[task_id]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.train)
+
+    def __len__(self) -> int:
+        return len(self.train)
+
+
 def train_explainer(
     explainer: RepresentationExplainer,
     datasets: Mapping[str, TransitionData],
@@ -637,32 +712,58 @@ def train_explainer(
     seed: int | None = None,
     max_grad_norm: float = 10.0,
     log_interval: int = 100,
-) -> dict[str, list[float]]:
+    eval_data: Mapping[str, TransitionData] | None = None,
+    eval_interval: int = 100,
+    patience: int | None = None,
+    min_delta: float = 0.01,
+    verbose: int = 0,
+) -> ExplainerHistory:
     """Train theta on all source tasks at once; each task's z stays fixed (paper Section 2.1).
 
     Every update draws ``batch_size`` transitions from each source task and minimises the sum of
     the per-task losses ``J(theta) = sum_i J_{S_i}(theta)``.
 
+    Early stopping: with ``eval_data`` the loss on it (the same sum over sources) is measured every
+    ``eval_interval`` updates, and with ``patience`` training stops once ``patience`` evaluations in
+    a row have not improved on the best one by a fraction ``min_delta``; ``n_updates`` stays the
+    upper bound.
+
     :param explainer: the explainer to train (in place).
     :param datasets: source id -> random-policy transitions.
     :param zs: source id -> fixed representation z_i ``[task_rep_dim]``.
-    :param n_updates: gradient steps.
+    :param n_updates: gradient steps (at most, with early stopping).
     :param batch_size: transitions per task per update.
     :param lr: Adam learning rate.
     :param lambda1: weight of the observation error.
     :param lambda2: weight of the reward error.
-    :param logger: SB3 logger; ``repr/loss_<task_id>`` is recorded (and dumped) every ``log_interval`` updates.
-    :param progress_bar: show a progress bar.
+    :param logger: SB3 logger: ``repr/loss`` and ``repr/loss_<task_id>`` (mean over the last
+        ``log_interval`` updates) and ``repr/updates`` are dumped every ``log_interval`` updates,
+        ``repr/val_loss`` and ``repr/val_loss_<task_id>`` at every evaluation.
+    :param progress_bar: show a progress bar (with the latest losses).
     :param seed: seeds the minibatch sampling.
     :param max_grad_norm: gradient-norm clip.
     :param log_interval: updates between two logger dumps.
-    :return: source id -> loss of every update.
+    :param eval_data: source id -> held-out transitions for the validation loss (None: no validation).
+    :param eval_interval: updates between two validation losses.
+    :param patience: evaluations without improvement before stopping (None: never stop early).
+    :param min_delta: relative improvement of the total validation loss that counts as one.
+    :param verbose: 1 prints how long the remaining updates will take, measured on the first ones.
+    :return: the :class:`ExplainerHistory` (per-source training curves, validation losses).
     """
     _check_sources(explainer, datasets, zs)
     check_int(n_updates, "n_updates", low=0, what="explainer training steps")
     check_int(batch_size, "batch_size", low=1, what="transitions per task per step")
+    check_int(eval_interval, "eval_interval", low=1, what="updates between two validation losses")
     check_number(lr, "lr", low=0.0, low_open=True)
     check_number(max_grad_norm, "max_grad_norm", low=0.0, low_open=True, allow_inf=True)
+    if patience is not None:
+        check_int(patience, "patience", low=1, what="evaluations without improvement before stopping; None: no early stop")
+        if not eval_data:
+            raise ValueError("early stopping (patience) needs validation data: pass eval_data")
+    if eval_data:
+        missing = set(datasets) - set(eval_data)
+        if missing:
+            raise KeyError(f"eval_data has no validation transitions for {sorted(missing)}")
     device = explainer.own_state_flag.device
     rng = np.random.default_rng(seed)
     # tasks with the same layout (e.g. the Navigation goals) go through the model in one pass
@@ -671,36 +772,86 @@ def train_explainer(
         by_layout.setdefault(data.layout, []).append(k)
     z_group = {lay: th.as_tensor(np.stack([zs[k] for k in ks]), device=device).float() for lay, ks in by_layout.items()}
     optimizer = th.optim.Adam(explainer.parameters(), lr=lr)
-    curves: dict[str, list[float]] = {k: [] for k in datasets}
+    history = ExplainerHistory(train={k: [] for k in datasets})
+    curves = history.train
+    best: float | None = None
+    waited = 0
     explainer.train()
-    bar = _progress(n_updates, progress_bar, "training the representation explainer")
-    for update in range(1, n_updates + 1):
-        losses = {}
-        for lay, names in by_layout.items():
-            batch = stack_batches([datasets[k].sample(batch_size, rng, device) for k in names])
-            per_task = explainer.loss(batch, z_group[lay], lambda1, lambda2, reduce=False, layout=lay).mean(-1)
-            losses.update(zip(names, per_task, strict=True))
-        total = th.stack(list(losses.values())).sum()
-        if not bool(th.isfinite(total)):
-            bad = {k: float(v) for k, v in losses.items() if not th.isfinite(v)}
-            check_finite_loss(float(total), "the representation explainer's loss", f"at phase-1 update {update} ({bad})")
-        optimizer.zero_grad()
-        total.backward()
-        th.nn.utils.clip_grad_norm_(explainer.parameters(), max_grad_norm)
-        optimizer.step()
-        for k, value in losses.items():
-            curves[k].append(value.item())
-        if logger is not None and (update % log_interval == 0 or update == n_updates):
-            for k, curve in curves.items():
-                logger.record(f"repr/loss_{k}", float(np.mean(curve[-log_interval:])))
-            logger.record("repr/updates", update)
-            logger.dump(step=update)
+    bar = _progress(n_updates, progress_bar, "phase 1: explainer updates")
+    start = time.perf_counter()
+    try:
+        for update in range(1, n_updates + 1):
+            losses = {}
+            for lay, names in by_layout.items():
+                batch = stack_batches([datasets[k].sample(batch_size, rng, device) for k in names])
+                per_task = explainer.loss(batch, z_group[lay], lambda1, lambda2, reduce=False, layout=lay).mean(-1)
+                losses.update(zip(names, per_task, strict=True))
+            total = th.stack(list(losses.values())).sum()
+            if not bool(th.isfinite(total)):
+                bad = {k: float(v) for k, v in losses.items() if not th.isfinite(v)}
+                check_finite_loss(float(total), "the representation explainer's loss", f"at phase-1 update {update} ({bad})")
+            optimizer.zero_grad()
+            total.backward()
+            th.nn.utils.clip_grad_norm_(explainer.parameters(), max_grad_norm)
+            optimizer.step()
+            for k, value in losses.items():
+                curves[k].append(value.item())
+            if verbose >= 1 and update == min(_TIMED_UPDATES, n_updates) < n_updates:
+                per_update = (time.perf_counter() - start) / update
+                rest = _duration(per_update * (n_updates - update))
+                print(
+                    f"Phase 1: {per_update:.2f} s per explainer update: at most {rest} more for {n_updates - update} updates"
+                    + (f" (fewer once the validation loss stops improving by {min_delta:.0%})" if patience else "")
+                )
+            if logger is not None and (update % log_interval == 0 or update == n_updates):
+                recent = {k: float(np.mean(curve[-log_interval:])) for k, curve in curves.items()}
+                logger.record("repr/loss", sum(recent.values()))
+                for k, value in recent.items():
+                    logger.record(f"repr/loss_{k}", value)
+                logger.record("repr/updates", update)
+                logger.dump(step=update)
+            if eval_data and (update % eval_interval == 0 or update == n_updates):
+                val = {k: prediction_error(explainer, eval_data[k], zs[k], lambda1, lambda2, seed=seed) for k in datasets}
+                explainer.train()
+                history.validation.append((update, val))
+                if logger is not None:
+                    logger.record("repr/val_loss", sum(val.values()))
+                    for k, value in val.items():
+                        logger.record(f"repr/val_loss_{k}", value)
+                    logger.dump(step=update)
+                if best is None or sum(val.values()) < best * (1.0 - min_delta):
+                    best, waited = sum(val.values()), 0
+                else:
+                    waited += 1
+                if patience is not None and waited >= patience and update < n_updates:
+                    history.stopped_early = True
+                    if verbose >= 1:
+                        window = patience * eval_interval
+                        print(
+                            f"Phase 1: validation loss converged (no {min_delta:.0%} improvement in {window} updates): "
+                            f"stopped after {update} of {n_updates} updates"
+                        )
+                    break
+            if bar is not None:
+                bar.update(1)
+                if update % 10 == 0:
+                    last_val = f", val {sum(history.validation[-1][1].values()):.4g}" if history.validation else ""
+                    bar.set_postfix_str(f"loss {total.item():.4g}{last_val}")
+    finally:
         if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    explainer.eval()
-    return curves
+            bar.close()
+        explainer.eval()
+    history.seconds = time.perf_counter() - start
+    return history
+
+
+# updates timed before the estimate of the rest is printed
+_TIMED_UPDATES = 10
+
+
+def _duration(seconds: float) -> str:
+    """``95`` -> ``'1.6 min'``; ``20`` -> ``'20 s'``."""
+    return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.1f} min"
 
 
 def stack_batches(batches: list[TensorDict]) -> TensorDict:
@@ -820,7 +971,7 @@ def infer_task_representation(
     explainer.eval()
     own_fit = _own_fits(explainer, data, z_src, lambda1, lambda2, eval_size, seed) if lambda_loc else th.zeros_like(w)
     curve = []
-    bar = _progress(n_updates, progress_bar, "inferring the task representation")
+    bar = _progress(n_updates, progress_bar, "transfer: inferring mu")
     try:
         for _ in range(n_updates):
             mu = th.softmax(w, dim=0)
@@ -840,6 +991,9 @@ def infer_task_representation(
             curve.append(value)
             if bar is not None:
                 bar.update(1)
+                if len(curve) % 10 == 0:
+                    top = int(mu.argmax())
+                    bar.set_postfix_str(f"objective {curve[-1]:.4g}, largest mu {mu[top].item():.2f} on {names[top]}")
     finally:
         for p, flag in zip(explainer.parameters(), requires_grad, strict=True):
             p.requires_grad_(flag)
