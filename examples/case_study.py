@@ -27,12 +27,11 @@ import os
 import time
 
 import numpy as np
-import torch as th
 
 from sb3_mattar import MATTAR
 from sb3_mattar.common.team_env import TeamEnv
 from sb3_mattar.envs import make_parallel_env
-from sb3_mattar.envs.navigation import SOURCE_GOALS, UNSEEN_GOALS
+from sb3_mattar.envs.navigation import SOURCE_GOALS, START, UNSEEN_GOALS
 
 SOURCES = [f"mattar/Navigation-{k}-v0" for k in range(len(SOURCE_GOALS))]
 PROFILES = {
@@ -72,8 +71,8 @@ def rollout(model: MATTAR, task_id: str, goal: tuple[int, int], seed: int = 0) -
     return np.stack(path), success
 
 
-def train(method: str, profile: dict, seed: int, verbose: int) -> MATTAR:
-    kwargs = dict(TRAIN_KWARGS, repr_steps=profile["repr_steps"], repr_updates=profile["repr_updates"])
+def train(method: str, profile: dict, seed: int, verbose: int, threads: int = 1) -> MATTAR:
+    kwargs = dict(TRAIN_KWARGS, repr_steps=profile["repr_steps"], repr_updates=profile["repr_updates"], n_threads=threads)
     if method == "w/o task rep.":
         kwargs["use_task_rep"] = False
     elif method == "0 task rep.":
@@ -119,6 +118,15 @@ def print_all_unseen(table: dict[str, dict[str, float]]) -> None:
         print(f"{method:17s} | " + " | ".join(f"{row[g]:.2f}" for g in goals) + f" | {np.mean(list(row.values())):.2f}")
 
 
+def source_name(k: int) -> str:
+    """How the figures name source goal k: by its index and its cell."""
+    return f"source {k} {SOURCE_GOALS[k]}"
+
+
+def unseen_name(k: int) -> str:
+    return f"unseen {k} {UNSEEN_GOALS[k]}"
+
+
 def plot_all_unseen(out: str, table: dict[str, dict[str, float]]) -> None:
     """``zero_shot.png``: zero-shot success of each method on each unseen goal, as grouped bars."""
     import matplotlib
@@ -128,7 +136,7 @@ def plot_all_unseen(out: str, table: dict[str, dict[str, float]]) -> None:
 
     goals = list(next(iter(table.values())))
     width = 0.8 / len(table)
-    fig, ax = plt.subplots(figsize=(7, 3.2))
+    fig, ax = plt.subplots(figsize=(8, 3.4))
     for i, (method, row) in enumerate(table.items()):
         mean = np.mean([row[g] for g in goals])
         ax.bar(
@@ -137,9 +145,11 @@ def plot_all_unseen(out: str, table: dict[str, dict[str, float]]) -> None:
             width,
             label=f"{method} (mean {mean:.2f})",
         )
-    ax.set_xticks(range(len(goals)), goals, fontsize=8)
+    labels = [unseen_name(int(g.split("-")[-1])).replace(" (", "\n(") for g in goals]
+    ax.set_xticks(range(len(goals)), labels, fontsize=7)
+    ax.set_xlabel("unseen goal (row, column)")
     ax.set_ylim(0, 1.05)
-    ax.set_ylabel("zero-shot success")
+    ax.set_ylabel("zero-shot success rate")
     ax.set_title("Zero-shot success on each unseen goal", fontsize=10)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
@@ -147,50 +157,91 @@ def plot_all_unseen(out: str, table: dict[str, dict[str, float]]) -> None:
     plt.close(fig)
 
 
-def plot(out: str, rep, paths: dict, unseen_goal: tuple[int, int], grid: int = 15) -> None:
+# the sources' colours; the unseen goal is drawn in black, a colour no source has
+SOURCE_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+UNSEEN_COLOR = "black"
+AGENT_STYLES = ("-", ":")  # agent 1 solid, agent 2 dotted
+
+
+def plot(out: str, rep, paths: dict, unseen: int, grid: int = 15) -> None:
+    """``weights.png``, ``source_errors.png`` and ``trajectories.png`` (see the module docstring).
+
+    :param rep: the unseen goal's TaskRepresentation.
+    :param paths: label -> (positions ``[T+1, 2, 2]``, source index or None for the unseen goal).
+    :param unseen: index of the unseen goal.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
-    names = [s.split("/")[-1].replace("Navigation-", "task-").replace("-v0", "") for s in SOURCES]
-    colors = plt.cm.tab10(np.arange(len(SOURCES)))
+    unseen_goal = UNSEEN_GOALS[unseen]
+    bar_labels = [source_name(k).replace(" (", "\n(") for k in range(len(SOURCES))]
     for fname, values, title, ylabel in (
-        ("weights.png", [rep.weights[s] for s in SOURCES], "Task representation of the unseen goal", "weight mu"),
+        (
+            "weights.png",
+            [rep.weights[s] for s in SOURCES],
+            f"mu: weight of each source in the representation of {unseen_name(unseen)}",
+            "weight mu (sums to 1)",
+        ),
         (
             "source_errors.png",
             [rep.source_errors[s] for s in SOURCES],
-            "Forward-model error on each source under the unseen goal's z",
-            "prediction error",
+            f"Forward-model error on each source's data, driven by the z of {unseen_name(unseen)}",
+            "prediction error (lower: more alike)",
         ),
     ):
-        fig, ax = plt.subplots(figsize=(6, 3.2))
-        ax.bar(names, values, color=colors)
-        ax.set_title(title, fontsize=10)
+        fig, ax = plt.subplots(figsize=(7, 3.4))
+        ax.bar(range(len(SOURCES)), values, color=SOURCE_COLORS)
+        ax.set_xticks(range(len(SOURCES)), bar_labels, fontsize=7)
+        ax.set_xlabel("source goal (row, column)")
+        ax.set_title(title, fontsize=9)
         ax.set_ylabel(ylabel)
-        ax.tick_params(axis="x", labelsize=8)
         fig.tight_layout()
         fig.savefig(os.path.join(out, fname), dpi=120)
         plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(7, 5.5))
+    fig, ax = plt.subplots(figsize=(8, 6))
     ax.set_xlim(-0.5, grid - 0.5)
-    ax.set_ylim(grid - 0.5, -0.5)
+    ax.set_ylim(grid - 0.5, -0.5)  # row 0 (north) at the top
     ax.set_xticks(range(grid))
     ax.set_yticks(range(grid))
     ax.tick_params(labelsize=6)
+    ax.set_xlabel("column (west to east)")
+    ax.set_ylabel("row (north to south)")
     ax.grid(True, lw=0.3)
-    for k, goal in enumerate(SOURCE_GOALS):
-        ax.add_patch(plt.Circle((goal[1], goal[0]), 0.45, color=colors[k], alpha=0.5))
-        ax.annotate(names[k], (goal[1], goal[0]), fontsize=7, ha="center", va="center")
-    ax.add_patch(plt.Circle((unseen_goal[1], unseen_goal[0]), 0.45, color="red", alpha=0.6))
+    ax.plot(START[1], START[0], marker="s", color="grey", ms=8, ls="none")
+    ax.annotate(f"start {START}", (START[1], START[0]), xytext=(4, 6), textcoords="offset points", fontsize=6)
+    goals = [(goal, SOURCE_COLORS[k], f"{k}") for k, goal in enumerate(SOURCE_GOALS)]
+    goals.append((unseen_goal, UNSEEN_COLOR, f"U{unseen}"))
+    for goal, color, text in goals:
+        ax.add_patch(
+            plt.Circle(
+                (goal[1], goal[0]), 0.45, facecolor=color, edgecolor=color, alpha=0.3 if color == UNSEEN_COLOR else 0.45
+            )
+        )
+        ax.annotate(text, (goal[1], goal[0]), fontsize=7, ha="center", va="center", weight="bold")
+        ax.annotate(f"{goal}", (goal[1], goal[0]), xytext=(0, -14), textcoords="offset points", fontsize=6, ha="center")
+    handles = []
     for label, (path, k) in paths.items():
-        style = {"color": "red", "ls": "--", "lw": 2} if k is None else {"color": colors[k], "lw": 1.2}
+        color = UNSEEN_COLOR if k is None else SOURCE_COLORS[k]
+        width = 2.0 if k is None else 1.2
         for agent in range(path.shape[1]):
             jitter = 0.12 * (agent - 0.5)
-            ax.plot(path[:, agent, 1] + jitter, path[:, agent, 0] + jitter, **style, label=label if agent == 0 else None)
-    ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.set_title("Trajectories: sources (solid) and the unseen goal (red, dashed)", fontsize=9)
+            ax.plot(path[:, agent, 1] + jitter, path[:, agent, 0] + jitter, color=color, lw=width, ls=AGENT_STYLES[agent])
+        handles.append(Line2D([], [], color=color, lw=width, label=label))
+    handles.append(Line2D([], [], color="grey", ls=AGENT_STYLES[0], label="agent 1 (solid)"))
+    handles.append(Line2D([], [], color="grey", ls=AGENT_STYLES[1], label="agent 2 (dotted)"))
+    ax.legend(
+        handles=handles, fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0), title="goal (row, column)", title_fontsize=7
+    )
+    ax.set_title(
+        "Greedy paths on every source goal and, zero-shot, on the unseen goal (black, U); "
+        "an episode ends once both agents are within one cell of the goal",
+        fontsize=8,
+        wrap=True,
+    )
     fig.tight_layout()
     fig.savefig(os.path.join(out, "trajectories.png"), dpi=120)
     plt.close(fig)
@@ -206,18 +257,17 @@ def main() -> None:
     )
     parser.add_argument("--episodes", type=int, default=32, help="evaluation episodes per task")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on small CPUs)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of MATTAR's work (its n_threads)")
     parser.add_argument("--out", default="case_study_out")
     parser.add_argument("--verbose", type=int, default=0)
     args = parser.parse_args()
-    th.set_num_threads(args.threads)
     os.makedirs(args.out, exist_ok=True)
     profile = PROFILES["quick" if args.quick else "full"]
     unseen = f"mattar/Navigation-unseen-{args.unseen}-v0"
     print(f"Training MATTAR on {len(SOURCES)} Navigation goals ({profile['steps']} steps), unseen: {unseen}")
 
     start = time.time()
-    model = train("MATTAR", profile, args.seed, args.verbose)
+    model = train("MATTAR", profile, args.seed, args.verbose, args.threads)
     sources_eval = source_success(model, args.seed, args.episodes)
     result, rep = zero_shot(model, unseen, profile, args.seed, args.episodes)
     summary = {
@@ -239,10 +289,10 @@ def main() -> None:
     print(f"MATTAR zero-shot success on {unseen}: {result['success_rate']:.2f}")
 
     paths = {}
-    for k in sorted({0, 2, 4, 6, args.unseen, (args.unseen + 1) % len(SOURCES)}):
-        paths[SOURCES[k].split("/")[-1]] = (rollout(model, SOURCES[k], SOURCE_GOALS[k], seed=args.seed)[0], k)
-    paths[f"unseen-{args.unseen}"] = (rollout(model, unseen, UNSEEN_GOALS[args.unseen], seed=args.seed)[0], None)
-    plot(args.out, rep, paths, UNSEEN_GOALS[args.unseen])
+    for k in range(len(SOURCES)):
+        paths[source_name(k)] = (rollout(model, SOURCES[k], SOURCE_GOALS[k], seed=args.seed)[0], k)
+    paths[unseen_name(args.unseen)] = (rollout(model, unseen, UNSEEN_GOALS[args.unseen], seed=args.seed)[0], None)
+    plot(args.out, rep, paths, args.unseen)
 
     if args.all_unseen:
         success, weights = all_unseen(model, profile, args.seed, args.episodes, done={unseen: (result, rep)})
@@ -251,7 +301,7 @@ def main() -> None:
     if args.ablations:
         for method in ("w/o task rep.", "0 task rep."):
             t0 = time.time()
-            ablation = train(method, profile, args.seed, args.verbose)
+            ablation = train(method, profile, args.seed, args.verbose, args.threads)
             summary["source_success_by_method"][method] = source_success(ablation, args.seed, args.episodes)
             measured = zero_shot(ablation, unseen, profile, args.seed, args.episodes)
             summary["zero_shot"][method] = measured[0]["success_rate"]

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-import torch as th
 
 from sb3_mattar import MATTAR
 
@@ -25,9 +24,8 @@ def main() -> None:
     parser.add_argument("--fast", action="store_true", help="short-run settings (lr 1e-3, quick epsilon decay)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", default="spread_mattar.zip")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core CPU)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of MATTAR's work (its n_threads)")
     args = parser.parse_args()
-    th.set_num_threads(args.threads)
 
     kwargs = {}
     if args.fast:
@@ -37,7 +35,7 @@ def main() -> None:
             "exploration_steps": 8000,
             "target_update_interval": 100,
         }
-    model = MATTAR("PINPolicy", args.sources, n_envs=8, verbose=1, seed=args.seed, **kwargs)
+    model = MATTAR("PINPolicy", args.sources, n_envs=8, verbose=1, seed=args.seed, n_threads=args.threads, **kwargs)
     model.learn(total_timesteps=args.steps, log_interval=20)
 
     for task_id in args.sources:

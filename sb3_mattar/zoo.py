@@ -27,6 +27,31 @@ from typing import Any
 
 COMMANDS = ("train", "enjoy", "optimize", "adapt")
 
+# printed before rl-zoo's own help: what is different when --algo is mattar
+TRAIN_HELP = """\
+sb3_mattar.zoo train: rl-baselines3-zoo's train with MATTAR registered (--algo mattar).
+Every argument below this note is rl-zoo's own; MATTAR adds:
+
+  source tasks  --env is the first source task; the YAML key `sources` lists the others
+                (zoo_configs/mattar.yml: Spread 4 + 2/7/9, Gather 4 + 2/7/9, the 8 Navigation goals).
+  YAML keys     the config is keyed by the --env id; `policy: PINPolicy`, `n_timesteps`, `n_envs`
+                (copies of each source) are rl-zoo's, every other key is a MATTAR constructor
+                argument: sources, learning_rate, batch_size (episodes per source per update),
+                buffer_size (episodes per source), target_update_interval, exploration_steps,
+                task_rep_dim, repr_steps, repr_updates, repr_patience, lambda_h, lambda_loc,
+                task_rep ("zero": the "0 task rep." ablation), use_task_rep (false: "w/o task rep."),
+                n_threads (torch threads inside MATTAR's work, default 1; rl-zoo's --num-threads
+                sets torch's for the rest). -params key:value overrides any of them.
+  phase 1       before the first policy step, MATTAR collects repr_steps random-policy steps per
+                source (default 50000) and trains its representation explainer for at most
+                repr_updates updates (default 2000; it stops once the held-out loss stops
+                improving). This budget is its own: -n / n_timesteps counts the policy's steps only.
+                With -params repr_steps:5000 repr_updates:300 phase 1 takes about a minute.
+  after training  python -m sb3_mattar.zoo adapt --model logs/mattar/<run>/<env>.zip --env <unseen id>
+                infers the unseen task's representation, evaluates zero-shot and saves the adapted model.
+
+"""
+
 
 def sample_mattar_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """Optuna sampler for MATTAR's main hyperparameters (registered as rl-zoo's ``mattar`` sampler).
@@ -79,6 +104,8 @@ def _run_zoo(script: str, argv: list[str]) -> None:
     from rl_zoo3.train import train
 
     entry = {"train": train, "enjoy": enjoy}[script]
+    if script == "train" and ("-h" in argv or "--help" in argv):
+        print(TRAIN_HELP)
     saved = sys.argv
     sys.argv = [f"sb3_mattar.zoo {script}", *_with_gym_package(argv)]
     try:

@@ -349,3 +349,17 @@ def test_cli_bad_input_is_a_message(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["transfer", "--sources", "2", "3", "--unseen", "3", "--out", str(tmp_path / "x")])
     assert "both source and unseen" in capsys.readouterr().err
+
+
+def test_cli_help_shows_defaults_profiles_and_families(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["transfer", "--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert "(default: spread)" in out and "(default: paper)" in out and "(default: 1)" in out
+    assert "(default: None)" not in out
+    for profile in ("tiny ", "quick ", "paper "):
+        assert f"\n  {profile}" in out, profile
+    for family in ("spread", "gather", "navigation", "smax-marines", "smax-sz"):
+        assert f"\n  {family} " in out, family
+    assert "5 seed(s), 2,000,000 training steps, 50,000 adaptation steps" in out

@@ -122,8 +122,9 @@ def test_dispatch_instances():
     env = gym.make("mattar/Gather-3-v0")
     vec = make_team_vec_env(env, seed=1)
     assert isinstance(vec, DummyVecEnv) and vec.envs[0].unwrapped is env
-    with pytest.raises(ValueError, match="n_envs=2"):
-        make_team_vec_env(env, n_envs=2)
+    # several copies of one of our families' envs: its core spawned, all stepped in one numpy call
+    vec = make_team_vec_env(env, n_envs=2)
+    assert isinstance(vec, TeamVecEnv) and vec.num_envs == 2 and vec.task_id == env.task_id
     assert make_team_vec_env(vec) is vec
     mpe = make_parallel_env("mattar/MPE2Spread-2-v0")
     vec = make_team_vec_env(mpe)

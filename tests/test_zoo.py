@@ -127,3 +127,15 @@ def test_every_config_key_builds_its_model(config):
 def test_launcher_help_and_bad_command():
     proc = subprocess.run([sys.executable, "-m", "sb3_mattar.zoo", "fly"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "train,enjoy,optimize,adapt" in proc.stdout
+
+
+def test_train_help_says_what_mattar_adds_before_rl_zoos_help():
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "sb3_mattar.zoo", "train", "--help"], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    ours, _, theirs = proc.stdout.partition("usage: sb3_mattar.zoo train")
+    for words in ("source tasks", "`sources`", "YAML keys", "repr_steps", "phase 1", "counts the policy's steps only"):
+        assert words in ours, words
+    assert "--algo" in theirs and "mattar" in theirs, "rl-zoo's own help must follow"

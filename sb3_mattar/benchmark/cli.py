@@ -44,15 +44,42 @@ def json_dict(text: str) -> dict:
     return value
 
 
+def profiles_help() -> str:
+    """The profiles and task families, for ``--help``."""
+    lines = ["profiles (--profile; an explicit flag overrides its profile's value):"]
+    for p in PROFILES.values():
+        lines.append(
+            f"  {p.name:<7s} {p.seeds} seed(s), {p.timesteps:,} training steps, {p.adapt_steps:,} adaptation steps, "
+            f"{p.eval_episodes} evaluation episodes"
+        )
+        if p.model_kwargs:
+            lines.append("          MATTAR overrides: " + ", ".join(f"{k}={v}" for k, v in p.model_kwargs.items()))
+        lines.append(f"          {p.note}")
+    lines.append("")
+    lines.append("families (--family; --sources / --unseen take sizes or names as below, or full ids):")
+    for f in FAMILIES.values():
+        lines.append(f"  {f.name:<13s} {f.id_format}  sources {' '.join(f.sources)}  unseen {' '.join(f.unseen)}")
+    lines.append("  (smax-* need the smax extra: pip install -e '.[smax]')")
+    return "\n".join(lines)
+
+
 def _common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--family", choices=sorted(FAMILIES), default="spread", help="task family")
-    parser.add_argument("--profile", choices=sorted(PROFILES), default="paper", help="budget; explicit flags override it")
-    parser.add_argument("--sources", nargs="+", help="source tasks: sizes (2 4 7 9), names or full gymnasium ids")
-    parser.add_argument("--seeds", type=int, help="number of seeds (seeds 0..N-1)")
-    parser.add_argument("--timesteps", type=steps, help="training steps on the sources per run (e.g. 2e6)")
-    parser.add_argument("--adapt-steps", type=steps, help="steps to infer an unseen task's representation")
-    parser.add_argument("--eval-episodes", type=int, help="evaluation episodes per task")
-    parser.add_argument("--curve-every", type=steps, help="env steps between learning-curve points (0: none)")
+    parser.add_argument("--family", choices=sorted(FAMILIES), default="spread", help="task family (see below)")
+    parser.add_argument("--profile", choices=sorted(PROFILES), default="paper", help="budget (see below)")
+    parser.add_argument(
+        "--sources", nargs="+", help="source tasks: sizes (2 4 7 9), names or full gymnasium ids (default: the family's)"
+    )
+    parser.add_argument("--seeds", type=int, help="number of seeds, seeds 0..N-1 (default: the profile's)")
+    parser.add_argument(
+        "--timesteps", type=steps, help="training steps on the sources per run, e.g. 2e6 (default: the profile's)"
+    )
+    parser.add_argument(
+        "--adapt-steps", type=steps, help="steps to infer an unseen task's representation (default: the profile's)"
+    )
+    parser.add_argument("--eval-episodes", type=int, help="evaluation episodes per task (default: the profile's)")
+    parser.add_argument(
+        "--curve-every", type=steps, help="env steps between learning-curve points, 0: none (default: the profile's)"
+    )
     parser.add_argument("--model-kwargs", type=json_dict, help="extra MATTAR constructor options as JSON")
     parser.add_argument("--out", required=True, help="output folder (reruns resume from it)")
     parser.add_argument("--n-jobs", type=int, default=1, help="parallel runs on this machine (processes)")
@@ -62,14 +89,44 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Each option's default in its help (unless the help says it), and the epilog's lines as written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS) or action.required:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m sb3_mattar.benchmark", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_mattar.benchmark",
+        description="The paper's experiments: transfer (Tables 4-6: zero-shot transfer of MATTAR and its ablations, mu), "
+        "finetune (Figure 4), report (rebuild an output folder's tables). `transfer --help` shows each option's default.",
+        epilog=profiles_help(),
+        formatter_class=_HelpFormatter,
+    )
     sub = parser.add_subparsers(dest="command", required=True)
-    transfer = sub.add_parser("transfer", help="train MATTAR and its ablations, transfer, write the paper's tables")
+    details = {"epilog": profiles_help(), "formatter_class": _HelpFormatter}
+    transfer = sub.add_parser(
+        "transfer",
+        help="train MATTAR and its ablations, transfer, write the paper's tables",
+        description="Train MATTAR and its two ablations on the source tasks, transfer to each unseen task, "
+        "and write report.md (the paper's table layout, ours / paper), mu, per-source errors, learning curves and "
+        "results.json into --out.",
+        **details,
+    )
     _common(transfer)
-    transfer.add_argument("--unseen", nargs="+", help="unseen tasks: sizes, names or full ids")
+    transfer.add_argument("--unseen", nargs="+", help="unseen tasks: sizes, names or full ids (default: the family's)")
     transfer.add_argument("--methods", nargs="+", choices=sorted(METHODS), help="table rows (default: all three)")
-    finetune = sub.add_parser("finetune", help="fine-tune the transferred policy vs learning from scratch")
+    finetune = sub.add_parser(
+        "finetune",
+        help="fine-tune the transferred policy vs learning from scratch",
+        description="Fine-tune the transferred MATTAR policy on one unseen task against learning from scratch "
+        "(with and without a task representation), the paper's Figure 4.",
+        **details,
+    )
     _common(finetune)
     finetune.add_argument("--target", help="the unseen task to fine-tune on (default: the family's first unseen task)")
     finetune.add_argument("--finetune-steps", type=steps, help="steps of each fine-tuning / from-scratch run")

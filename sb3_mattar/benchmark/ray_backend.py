@@ -29,12 +29,9 @@ def import_ray() -> Any:
 
 
 def _run_in_scratch(run_fn: Any, spec: RunSpec) -> tuple[dict[str, Any], dict[str, bytes]]:
-    # Runs on a Ray worker: one torch thread per task (Ray gives each task one CPU).
-    import torch as th
-
+    # Runs on a Ray worker; Ray gives each task one CPU, and MATTAR works with its n_threads (default 1).
     from sb3_mattar.benchmark.runner import execute
 
-    th.set_num_threads(1)
     with tempfile.TemporaryDirectory(prefix=f"sb3_mattar_{spec.name}_") as scratch:
         result = execute(run_fn, spec, scratch)
         files = {}

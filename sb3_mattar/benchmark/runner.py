@@ -58,32 +58,20 @@ def execute(run_fn: RunFn, spec: RunSpec, folder: str) -> dict[str, Any]:
     }
 
 
-def _init_worker() -> None:
-    # One thread per process: n_jobs processes on n_jobs cores, no oversubscription.
-    import torch as th
-
-    th.set_num_threads(1)
-
-
 def _local_results(
     run_fn: RunFn, todo: Sequence[tuple[RunSpec, str]], n_jobs: int
 ) -> Iterator[tuple[RunSpec, dict[str, Any] | BaseException]]:
+    # torch threads: every run's work goes through MATTAR's methods, which use the model's n_threads
+    # (default 1, so n_jobs processes keep to n_jobs cores)
     if n_jobs == 1:
-        import torch as th
-
-        threads = th.get_num_threads()
-        th.set_num_threads(1)  # small networks: one thread is faster, and never oversubscribes a shared machine
-        try:
-            for spec, folder in todo:
-                try:
-                    yield spec, execute(run_fn, spec, folder)
-                except Exception as error:  # keep going: one broken run must not lose the others
-                    yield spec, error
-        finally:
-            th.set_num_threads(threads)
+        for spec, folder in todo:
+            try:
+                yield spec, execute(run_fn, spec, folder)
+            except Exception as error:  # keep going: one broken run must not lose the others
+                yield spec, error
         return
     context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(max_workers=n_jobs, mp_context=context, initializer=_init_worker) as pool:
+    with concurrent.futures.ProcessPoolExecutor(max_workers=n_jobs, mp_context=context) as pool:
         futures = {pool.submit(execute, run_fn, spec, folder): spec for spec, folder in todo}
         for future in concurrent.futures.as_completed(futures):
             error = future.exception()

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Any
+import contextlib
+import functools
+from collections.abc import Callable, Iterator
+from typing import Any, TypeVar
 
+import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout
-from sb3_mattar.common.vec_env import make_team_vec_env
+from sb3_mattar.common.vec_env import EnvCopyError, make_team_vec_env
 
 TEAM_OBS_KEYS = ("obs", "state", "action_mask")
 
@@ -19,22 +23,22 @@ def make_task_vec_env(
     seed: int | None = None,
     vec_env_cls: type[VecEnv] | None = None,
     env_kwargs: dict[str, Any] | None = None,
+    verbose: int = 0,
 ) -> VecEnv:
     """A VecEnv of ``n_envs`` copies of a task given as a ``mattar/...`` id, gymnasium id, TeamEnv,
-    PettingZoo ParallelEnv or VecEnv (through :func:`sb3_mattar.common.vec_env.make_team_vec_env`)."""
-    vec_env = make_team_vec_env(env, n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls, env_kwargs=env_kwargs)
+    PettingZoo ParallelEnv or VecEnv (through :func:`sb3_mattar.common.vec_env.make_team_vec_env`).
+
+    An env instance that cannot be copied runs alone (``n_envs=1``), with a note at ``verbose >= 1``.
+    """
+    kwargs = {"seed": seed, "vec_env_cls": vec_env_cls, "env_kwargs": env_kwargs, "verbose": verbose}
+    try:
+        vec_env = make_team_vec_env(env, n_envs=n_envs, **kwargs)
+    except EnvCopyError as error:
+        if verbose >= 1:
+            print(f"{error.args[0].split(', but')[0]}: it runs as one env (n_envs=1)")
+        vec_env = make_team_vec_env(env, n_envs=1, **kwargs)
     check_team_spaces(vec_env, env)
     return vec_env
-
-
-def can_copy(env: Any) -> bool:
-    """Whether ``n_envs`` copies of ``env`` can be made: an id, a VecEnv (used as it is) or a batched family's env.
-
-    A TeamEnv or PettingZoo env instance is one env: it is used alone (``n_envs=1``).
-    """
-    from sb3_mattar.envs.base import BatchedParallelEnv
-
-    return isinstance(env, (str, VecEnv, BatchedParallelEnv))
 
 
 def check_team_spaces(vec_env: VecEnv, original: Any = None) -> None:
@@ -102,3 +106,49 @@ def task_id_of(env: Any, vec_env: VecEnv, default: str) -> str:
         return task_id
     spec = getattr(env, "spec", None) or _first_attr(vec_env, "spec")
     return getattr(spec, "id", None) or default
+
+
+# -- torch threads ---------------------------------------------------------------------------------
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def check_n_threads(n_threads: Any) -> int | None:
+    """``n_threads`` if it is None or a whole number >= 1, else a ValueError that names the allowed values."""
+    if n_threads is None:
+        return None
+    if isinstance(n_threads, bool) or not isinstance(n_threads, int) or n_threads < 1:
+        raise ValueError(f"n_threads must be None (leave torch's setting alone) or an int >= 1, got {n_threads!r}")
+    return n_threads
+
+
+@contextlib.contextmanager
+def torch_threads(n_threads: int | None) -> Iterator[None]:
+    """Run a block with ``n_threads`` torch intra-op threads, then restore the caller's setting.
+
+    ``None`` leaves torch's setting alone. The library's networks are small: on a small or shared
+    CPU one thread is much faster than torch's default of one per core (``benchmarks/threads.py``),
+    while the caller's own torch code keeps whatever it asked for.
+    """
+    if n_threads is None:
+        yield
+        return
+    previous = th.get_num_threads()
+    if previous == n_threads:
+        yield
+        return
+    th.set_num_threads(n_threads)
+    try:
+        yield
+    finally:
+        th.set_num_threads(previous)
+
+
+def with_torch_threads(method: F) -> F:
+    """Decorate a method so it runs under ``torch_threads(self.n_threads)`` (see :func:`torch_threads`)."""
+
+    @functools.wraps(method)
+    def wrapper(self: Any, *args: Any, **kwargs: Any) -> Any:
+        with torch_threads(getattr(self, "n_threads", None)):
+            return method(self, *args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]

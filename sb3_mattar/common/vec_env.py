@@ -11,6 +11,7 @@ an episode ``infos[i]["is_success"]`` and ``infos[i]["episode"] = {"r", "l", "t"
 
 from __future__ import annotations
 
+import copy
 import time
 import warnings
 from collections.abc import Sequence
@@ -216,16 +217,60 @@ def _is_batched_task(env_id: str) -> bool:
     return entry is not None and isinstance(entry[0], type) and issubclass(entry[0], BatchedParallelEnv)
 
 
-def _single(env: gym.Env, n_envs: int, seed: int | None, vec_env_cls: type[VecEnv] | None, what: str) -> VecEnv:
-    if n_envs != 1:
-        raise ValueError(
-            f"a {what} instance is one env, but n_envs={n_envs} was asked for: pass n_envs=1, or a task id to get copies"
-        )
-    monitored = env if isinstance(env, Monitor) else Monitor(env)  # Monitor writes the "episode" infos
-    vec_env = (vec_env_cls or DummyVecEnv)([lambda: monitored])
-    if seed is not None:
+class EnvCopyError(ValueError):
+    """An env instance was asked for in several copies but cannot be rebuilt."""
+
+
+def copy_env(env: Any) -> tuple[Any, str]:
+    """A fresh, independent copy of an env instance, and how it was made.
+
+    A ``gym.make`` result is made again from its spec (the same id and keyword arguments, the
+    same wrappers); anything else is deep-copied (a PettingZoo env built on ``EzPickle`` is then
+    rebuilt from its constructor arguments).
+
+    :raises EnvCopyError: when neither works (an env that holds a simulator process, say).
+    """
+    spec = getattr(env, "spec", None)
+    if isinstance(env, gym.Env) and spec is not None:
+        try:
+            return gym.make(spec), f"gym.make({spec.id!r}, ...)"
+        except Exception:  # a spec that cannot be made again here (e.g. an unregistered id): try a deep copy
+            pass
+    try:
+        return copy.deepcopy(env), "copy.deepcopy"
+    except Exception as error:
+        raise EnvCopyError(f"cannot copy the {type(env).__name__} instance ({type(error).__name__}: {error})") from error
+
+
+def _copies(env: gym.Env, n_envs: int, seed: int | None, vec_env_cls: type[VecEnv] | None, what: str, verbose: int) -> VecEnv:
+    """The instance ``env`` itself plus ``n_envs - 1`` copies of it (:func:`copy_env`), each Monitor-wrapped."""
+    envs = [env]
+    how = ""
+    try:
+        for _ in range(n_envs - 1):
+            copied, how = copy_env(env)
+            envs.append(copied)
+    except EnvCopyError as error:
+        raise EnvCopyError(
+            f"{error}, but n_envs={n_envs} copies were asked for: pass n_envs=1 to use it alone, or a task id to get copies"
+        ) from error
+    if verbose >= 1 and n_envs > 1:
+        print(f"{what} instance: your env and {n_envs - 1} copies made with {how} (n_envs={n_envs}; n_envs=1 uses it alone)")
+    monitored = [e if isinstance(e, Monitor) else Monitor(e) for e in envs]  # Monitor writes the "episode" infos
+    vec_env = (vec_env_cls or DummyVecEnv)([lambda e=e: e for e in monitored])
+    # distinct seeds even without one (SB3 draws a base seed): deep copies would otherwise repeat each other
+    if seed is not None or n_envs > 1:
         vec_env.seed(seed)
     return vec_env
+
+
+def _batched_team_env(env: Any) -> BatchedParallelEnv | None:
+    """The batched family env under a plain TeamEnv that a TeamVecEnv reproduces exactly, else None."""
+    if not isinstance(env, TeamEnv) or not isinstance(env.parallel_env, BatchedParallelEnv):
+        return None
+    penv = env.parallel_env
+    same = env.episode_limit == penv.core.episode_limit and env.invalid_action == "raise" and env.task_id == penv.core.task_id
+    return penv if same else None
 
 
 def make_team_vec_env(
@@ -234,19 +279,26 @@ def make_team_vec_env(
     seed: int | None = None,
     vec_env_cls: type[VecEnv] | None = None,
     env_kwargs: dict[str, Any] | None = None,
+    verbose: int = 0,
 ) -> VecEnv:
     """A VecEnv with TeamEnv spaces from any description of a task.
 
     :param env: a ``mattar/...`` id (a fast :class:`TeamVecEnv` when its family is batched and
         ``vec_env_cls`` is None, otherwise ``vec_env_cls`` / ``DummyVecEnv`` of Monitor-wrapped
-        TeamEnvs), any gymnasium id whose env is a TeamEnv, a ``TeamEnv`` instance (``n_envs=1``),
-        a PettingZoo ``ParallelEnv`` instance (wrapped in a TeamEnv; a batched family's env gives a
-        TeamVecEnv of ``n_envs`` copies), or an SB3 VecEnv with TeamEnv spaces (returned as is).
+        TeamEnvs), any gymnasium id whose env is a TeamEnv, a ``TeamEnv`` instance or ``gym.make``
+        result, a PettingZoo ``ParallelEnv`` instance (wrapped in a TeamEnv), or an SB3 VecEnv with
+        TeamEnv spaces (returned as is). An instance is used itself; with ``n_envs > 1`` the other
+        copies are made from it (:func:`copy_env`: from its gymnasium spec, else ``copy.deepcopy``;
+        our batched families step all copies of their core at once), and an instance that cannot
+        be copied raises :class:`EnvCopyError`.
     :param n_envs: number of copies.
     :param seed: seed of the first copy (copy i gets ``seed + i``), used at the next ``reset()``.
     :param vec_env_cls: VecEnv class for non-batched paths (``DummyVecEnv`` by default).
     :param env_kwargs: keyword arguments of the env (with an id).
+    :param verbose: 1 prints a note when copies of an instance are made.
     """
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     if vec_env_cls is TeamVecEnv:
         vec_env_cls = None  # asking for the batched env by name
     if isinstance(env, VecEnv):
@@ -271,14 +323,22 @@ def make_team_vec_env(
             )
         return vec_env
     if isinstance(env, TeamEnv) or isinstance(getattr(env, "unwrapped", None), TeamEnv):
-        return _single(env, n_envs, seed, vec_env_cls, "TeamEnv")
+        penv = _batched_team_env(env) if n_envs > 1 and vec_env_cls is None else None
+        if penv is not None:  # one of our families: n_envs copies of its core in one numpy call
+            if verbose >= 1:
+                print(f"TeamEnv instance of {penv.core.task_id}: {n_envs} fresh copies of its task in one TeamVecEnv")
+            vec_env = TeamVecEnv(penv, n_envs=n_envs)
+            if seed is not None:
+                vec_env.seed(seed)
+            return vec_env
+        return _copies(env, n_envs, seed, vec_env_cls, "TeamEnv", verbose)
     if isinstance(env, ParallelEnv):
         if isinstance(env, BatchedParallelEnv) and vec_env_cls is None:
             vec_env = TeamVecEnv(env, n_envs=n_envs)
             if seed is not None:
                 vec_env.seed(seed)
             return vec_env
-        return _single(TeamEnv(env), n_envs, seed, vec_env_cls, "ParallelEnv")
+        return _copies(TeamEnv(env), n_envs, seed, vec_env_cls, "ParallelEnv", verbose)
     raise TypeError(
         f"make_team_vec_env got {type(env).__name__}; it accepts a mattar/ or gymnasium env id (str), a TeamEnv, "
         "a PettingZoo ParallelEnv or an SB3 VecEnv with TeamEnv spaces"

@@ -23,7 +23,14 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout, LayoutError
 from sb3_mattar.common.team_env import TaskContractError
-from sb3_mattar.common.utils import can_copy, make_task_vec_env, task_episode_limit, task_id_of, task_layout
+from sb3_mattar.common.utils import (
+    check_n_threads,
+    make_task_vec_env,
+    task_episode_limit,
+    task_id_of,
+    task_layout,
+    with_torch_threads,
+)
 from sb3_mattar.common.validation import (
     NonFiniteError,
     check_bool,
@@ -116,6 +123,8 @@ class TaskRunner:
         self.n_steps = 0  # env steps collected on this task (its own epsilon schedule)
         # our batched cores build masks from tables (TeamEnv checks those of other envs itself); others: every step
         self.check_masks = not isinstance(vec_env, TeamVecEnv)
+        # the task as it was given (an id can be built again, e.g. for phase 1's validation data)
+        self.source: Any = None
 
 
 class MATTAR(RepresentationMixin, BaseAlgorithm):
@@ -140,9 +149,12 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
     Time limits are not terminal states: a truncated episode bootstraps from its last observation,
     a terminated one does not.
 
-    Speed: the networks run whole episode batches at once (see :class:`PINPolicy`). torch's thread
-    count is left to the user; on a small or shared CPU ``th.set_num_threads(1)`` is much faster
-    than the default (``benchmarks/train_throughput.py`` measures both).
+    Speed: the networks run whole episode batches at once (see :class:`PINPolicy`). The library
+    works with ``n_threads`` torch threads (default 1, much faster than torch's default on a small or
+    shared CPU; ``benchmarks/threads.py``) and gives the caller's setting back afterwards.
+
+    Phase 1 has its own budget (``repr_steps`` random-policy steps per source, at most
+    ``repr_updates`` explainer updates): ``total_timesteps`` of ``learn()`` counts phase 2 only.
 
     :param policy: ``"PINPolicy"`` or a policy class.
     :param env: the source task(s): one env id / TeamEnv / PettingZoo ParallelEnv / VecEnv, or a list.
@@ -176,7 +188,11 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
     :param lambda_h: weight of the entropy term when inferring an unseen task's z; the objective is
         ``loss + lambda_h * H(mu)``, so a positive value *minimises* the entropy (a sparse mu).
     :param lambda_loc: weight of the locality term ``sum_i mu_i J(z_i)`` at transfer (0: the paper's objective).
-    :param repr_updates: explainer training steps in phase 1 (each sums the loss over all sources).
+    :param repr_updates: explainer training steps in phase 1 (each sums the loss over all sources), at
+        most: with ``repr_patience`` phase 1 stops once the validation loss has converged.
+    :param repr_patience: phase 1 measures the explainer's loss on held-out random-policy steps
+        every 100 updates and stops after ``repr_patience`` measurements in a row without a 1%
+        improvement on the best; None always runs ``repr_updates`` updates.
     :param repr_batch_size: transitions per source task per explainer training step.
     :param repr_learning_rate: Adam learning rate of the explainer.
     :param adapt_updates: optimisation steps on mu when inferring a task's representation.
@@ -194,6 +210,11 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
     :param verbose: 0 silent, 1 info, 2 debug.
     :param seed: seed of torch, numpy, exploration, buffer sampling and the envs.
     :param device: torch device (``"auto"``).
+    :param n_threads: torch threads while the library works (``learn``, ``adapt``,
+        ``infer_task_representation``, ``evaluate``); the caller's setting is restored afterwards.
+        Default 1: the networks are small, and on a small or shared CPU one thread is faster than
+        torch's one per core, many times so when another job shares the cores
+        (``benchmarks/threads.py``). None leaves torch's setting alone.
     :param _init_setup_model: whether to build the networks at creation.
     """
 
@@ -227,6 +248,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         lambda_h: float = 0.1,
         lambda_loc: float = 1.0,
         repr_updates: int = 2000,
+        repr_patience: int | None = 3,
         repr_batch_size: int = 256,
         repr_learning_rate: float = 1e-3,
         adapt_updates: int = 300,
@@ -242,6 +264,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
+        n_threads: int | None = 1,
         _init_setup_model: bool = True,
     ) -> None:
         super().__init__(
@@ -256,6 +279,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             support_multi_env=True,
             seed=seed,
         )
+        self.n_threads = check_n_threads(n_threads)
         self.buffer_size = buffer_size
         self.batch_size = batch_size
         self.gamma = gamma
@@ -279,6 +303,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         self.lambda_h = lambda_h
         self.lambda_loc = lambda_loc
         self.repr_updates = repr_updates
+        self.repr_patience = repr_patience
         self.repr_batch_size = repr_batch_size
         self.repr_learning_rate = repr_learning_rate
         self.adapt_updates = adapt_updates
@@ -288,6 +313,8 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         # task id -> TaskRepresentation.to_dict() of every task adapt() registered (saved)
         self.task_representations: dict[str, dict[str, Any]] = {}
         self.repr_loss: dict[str, float] = {}
+        # phase 1's record: updates done, whether it stopped early, validation losses (saved)
+        self.repr_history: dict[str, Any] = {}
         self._source_data: dict[str, Any] = {}
         self.obs_dtype = obs_dtype
         self.vec_env_cls = vec_env_cls
@@ -352,6 +379,8 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         check_number(self.lambda_h, "lambda_h", what="weight of the entropy of mu; negative spreads mu")
         check_number(self.lambda_loc, "lambda_loc", low=0.0, what="weight of the locality term")
         check_int(self.repr_updates, "repr_updates", low=1, what="explainer training steps in phase 1")
+        if self.repr_patience is not None:
+            check_int(self.repr_patience, "repr_patience", low=1, what="held-out losses without a 1% gain")
         check_int(self.repr_batch_size, "repr_batch_size", low=1, what="transitions per source task per step")
         check_number(self.repr_learning_rate, "repr_learning_rate", low=0.0, low_open=True)
         check_int(self.adapt_updates, "adapt_updates", low=1, what="optimisation steps on mu")
@@ -364,6 +393,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         check_optional_dict(self.policy_kwargs, "policy_kwargs")
         check_int(self._stats_window_size, "stats_window_size", low=1, what="episodes averaged in the statistics")
         check_int(self.verbose, "verbose", low=0, high=2)
+        check_n_threads(getattr(self, "n_threads", None))
         if self.seed is not None:
             check_int(self.seed, "seed", low=0)
 
@@ -396,7 +426,12 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
 
     def _make_vec_env(self, env: Any, n_envs: int | None = None, seed: int | None = None) -> VecEnv:
         return make_task_vec_env(
-            env, n_envs=n_envs or self.n_envs, seed=seed, vec_env_cls=self.vec_env_cls, env_kwargs=self.env_kwargs
+            env,
+            n_envs=n_envs or self.n_envs,
+            seed=seed,
+            vec_env_cls=self.vec_env_cls,
+            env_kwargs=self.env_kwargs,
+            verbose=self.verbose,
         )
 
     def _set_training_tasks(self, env: Any) -> None:
@@ -429,6 +464,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
                 layout, info.episode_limit, self.buffer_size, vec_env.num_envs, np.dtype(self.obs_dtype), task_id=task_id
             )
             runners[task_id] = TaskRunner(info, vec_env, buffer, self._stats_window_size)
+            runners[task_id].source = task
         self._runners = runners
         first = next(iter(runners.values()))
         self.env = first.vec_env
@@ -539,6 +575,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         frac = min(1.0, steps / max(1, self.exploration_steps))
         return self.exploration_initial_eps + frac * (self.exploration_final_eps - self.exploration_initial_eps)
 
+    @with_torch_threads
     def learn(
         self: SelfMATTAR,
         total_timesteps: int,
@@ -551,16 +588,17 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
     ) -> SelfMATTAR:
         """Train the policy on the source tasks for ``total_timesteps`` env steps (over all tasks).
 
-        Runs phase 1 (``_setup_representation``) first, once, when ``use_task_rep``. On a
-        KeyboardInterrupt the running episodes are dropped, the model is left consistent (it can
-        be saved and trained further) and the interrupt is re-raised.
+        Runs phase 1 first, once, when ``use_task_rep`` (``_setup_representation``; its budget is its
+        own: ``repr_steps`` and ``repr_updates``, not ``total_timesteps``). On a KeyboardInterrupt the
+        running episodes are dropped, the model is left consistent (it can be saved and trained
+        further) and the interrupt is re-raised.
 
-        :param total_timesteps: env steps to collect (each vectorised step counts ``n_envs``).
+        :param total_timesteps: env steps to collect in phase 2 (each vectorised step counts ``n_envs``).
         :param callback: SB3 callback(s), called after every vectorised env step.
         :param log_interval: log every ``log_interval`` rollouts (one rollout = ``n_envs`` episodes of one task).
         :param tb_log_name: TensorBoard run name.
         :param reset_num_timesteps: reset the step counter (and the envs).
-        :param progress_bar: show SB3's progress bar.
+        :param progress_bar: show SB3's progress bar (and phase 1's bars).
         :param env: train on these tasks from now on (see :meth:`set_env`; e.g. fine-tuning an adapted
             task with its z fixed).
         """
@@ -569,9 +607,6 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             self.set_env(env)
         if not self._runners:
             raise ValueError("no training task: pass env= to MATTAR.load(), or call set_env(), before learn()")
-        if self.use_task_rep and not self.representation_ready:
-            self._setup_representation()
-            self.representation_ready = True
         last_obs = self._last_obs
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
@@ -907,6 +942,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             hidden[np.asarray(episode_start, dtype=bool).reshape(-1)] = 0.0
         return th.as_tensor(hidden, device=self.device).reshape(1, n * n_agents, hidden_dim)
 
+    @with_torch_threads
     def evaluate(
         self,
         env: Any,
@@ -941,7 +977,8 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
             keys = ("success_rate", "mean_return", "mean_length")
             return {"per_task": per_task, **{k: float(np.mean([r[k] for r in per_task.values()])) for k in keys}}
         owned = not isinstance(env, VecEnv)
-        vec_env = self._make_vec_env(env, n_envs=n_envs or (min(n_episodes, 8) if can_copy(env) else 1), seed=seed)
+        # an env instance gets copies when it can be rebuilt, else it runs alone (_make_vec_env)
+        vec_env = self._make_vec_env(env, n_envs=n_envs or min(n_episodes, 8), seed=seed)
         try:
             task_id = task_id or task_id_of(env, vec_env, default="")
             if z is None and not self.use_task_rep and task_id not in self.task_registry:

@@ -7,13 +7,15 @@ talks to the learner only through its task registry (``register_task``, ``task_r
 
 from __future__ import annotations
 
+import time
 import warnings
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from stable_baselines3.common.utils import configure_logger
 
-from sb3_mattar.common.utils import can_copy, task_episode_limit, task_id_of, task_layout
+from sb3_mattar.common.utils import task_episode_limit, task_id_of, task_layout, with_torch_threads
 from sb3_mattar.common.validation import check_int
 from sb3_mattar.mattar.explainer import (
     RepresentationExplainer,
@@ -26,6 +28,14 @@ from sb3_mattar.mattar.task_rep import TaskRepresentation
 
 # source samples kept to report the forward model's per-source error at transfer (Figure 3a)
 _SOURCE_ERROR_SAMPLES = 4096
+# phase 1's early stop: the held-out loss every REPR_EVAL_INTERVAL updates; an improvement is REPR_MIN_DELTA
+REPR_EVAL_INTERVAL = 100
+REPR_MIN_DELTA = 0.01
+
+
+def _validation_steps(repr_steps: int) -> int:
+    """Held-out random-policy steps per source for phase 1's validation loss: a tenth, 256 to 4096."""
+    return int(min(4096, max(256, repr_steps // 10)))
 
 
 class RepresentationMixin:
@@ -43,30 +53,71 @@ class RepresentationMixin:
             self.explainer = RepresentationExplainer(self.model_layout, **kwargs).to(self.device)
 
     # -- phase 1 --------------------------------------------------------------------------------
-    def _setup_representation(self) -> None:
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: Any = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, Any]:
+        """SB3's set-up of ``learn()``, with phase 1 in front of it the first time.
+
+        Phase 1 logs ``repr/*`` to the logger (and TensorBoard run) that phase 2 then uses.
+        """
+        if not self.use_task_rep or self.representation_ready:
+            return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if not self._custom_logger:
+            self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
+        self._setup_representation(progress_bar=progress_bar, total_timesteps=total_timesteps)
+        self.representation_ready = True
+        custom, self._custom_logger = self._custom_logger, True  # SB3 would open a second run
+        try:
+            return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        finally:
+            self._custom_logger = custom
+
+    def _setup_representation(self, progress_bar: bool = False, total_timesteps: int | None = None) -> None:
         """Phase 1: collect ``repr_steps`` random-policy steps per source task, train the explainer.
 
         The source z stay fixed (they were set at registration); only theta learns. Runs once, the
-        first time ``learn()`` is called with ``use_task_rep=True``.
+        first time ``learn()`` is called with ``use_task_rep=True``. A held-out set of random-policy
+        steps per source (from a fresh copy of the task when it is given by id) gives the
+        validation loss that stops training early (``repr_patience``).
+
+        :param progress_bar: show progress bars (collection, explainer updates).
+        :param total_timesteps: phase 2's budget, only to say that phase 1's is separate.
         """
+        sources = [(task_id, runner) for task_id, runner in self._runners.items() if runner.info.is_source]
+        if not sources:
+            return
+        n_val = _validation_steps(self.repr_steps)
+        if self.verbose >= 1:
+            print(
+                f"Phase 1 (task representations): {len(sources)} source tasks x {self.repr_steps} random-policy steps "
+                f"(+{n_val} held out), then at most {self.repr_updates} explainer updates. This budget is its own "
+                "(repr_steps, repr_updates)"
+                + (f": total_timesteps={total_timesteps} counts phase 2 only" if total_timesteps is not None else "")
+            )
+        logger = getattr(self, "_logger", None)  # None when phase 1 is run by hand, outside learn()
+        start = time.perf_counter()
         datasets: dict[str, TransitionData] = {}
+        validation: dict[str, TransitionData] = {}
         for k, (task_id, runner) in enumerate(self._runners.items()):
             if not runner.info.is_source:
                 continue
             seed = None if self.seed is None else self.seed + 7919 + k
-            if self.verbose >= 1:
-                print(f"Phase 1: collecting {self.repr_steps} random-policy steps on {task_id}")
             datasets[task_id] = collect_random_transitions(
-                runner.vec_env, self.repr_steps, seed=seed, progress_bar=self.verbose >= 1, task_id=task_id
+                runner.vec_env, self.repr_steps, seed=seed, progress_bar=progress_bar, task_id=task_id
             )
+            validation[task_id] = self._validation_data(runner, task_id, n_val, None if seed is None else seed + 104729)
             # the VecEnv was stepped by the random policy: start fresh episodes for the policy
             runner.last_obs = None
         self._last_obs = None
-        if not datasets:
-            return
+        collect_s = time.perf_counter() - start
+        if self.verbose >= 1:
+            print(f"Phase 1: collected {len(datasets)} x {self.repr_steps} steps in {collect_s:.0f} s")
         zs = {task_id: self.task_registry[task_id].z for task_id in datasets}
-        # SB3's logger exists only after _setup_learn; phase 1 runs before it
-        logger = getattr(self, "_logger", None)
         history = train_explainer(
             self.explainer,
             datasets,
@@ -77,16 +128,44 @@ class RepresentationMixin:
             lambda1=self.lambda1,
             lambda2=self.lambda2,
             logger=logger,
-            progress_bar=self.verbose >= 1,
+            progress_bar=progress_bar,
             seed=self.seed,
+            eval_data=validation,
+            eval_interval=REPR_EVAL_INTERVAL,
+            patience=self.repr_patience,
+            min_delta=REPR_MIN_DELTA,
+            verbose=self.verbose,
         )
         self.repr_loss = {task_id: float(curve[-1]) for task_id, curve in history.items() if curve}
+        self.repr_history = {
+            "updates": history.n_updates,
+            "stopped_early": history.stopped_early,
+            "collect_seconds": collect_s,
+            "train_seconds": history.seconds,
+            "validation": [[update, losses] for update, losses in history.validation],
+        }
         if self.verbose >= 1:
+            how = "stopped early: validation loss converged" if history.stopped_early else "the full budget"
+            print(f"Phase 1: {history.n_updates} explainer updates in {history.seconds:.0f} s ({how})")
+            last = history.validation[-1][1] if history.validation else {}
             for task_id, loss in self.repr_loss.items():
-                print(f"Phase 1: forward-model loss on {task_id}: {loss:.4f}")
+                held_out = f", held out {last[task_id]:.4f}" if task_id in last else ""
+                print(f"Phase 1: forward-model loss on {task_id}: {loss:.4f}{held_out}")
         self._source_data = {task_id: _subset(data, _SOURCE_ERROR_SAMPLES, self.seed) for task_id, data in datasets.items()}
 
+    def _validation_data(self, runner: Any, task_id: str, n_steps: int, seed: int | None) -> TransitionData:
+        """Held-out random-policy steps of a source: from a fresh copy of a task given by id (so the
+        training VecEnv's episodes are those it would have without validation), else from its VecEnv."""
+        if isinstance(runner.source, str):
+            vec_env = self._make_vec_env(runner.source, seed=seed)
+            try:
+                return collect_random_transitions(vec_env, n_steps, seed=seed, task_id=task_id)
+            finally:
+                vec_env.close()
+        return collect_random_transitions(runner.vec_env, n_steps, seed=seed, task_id=task_id)
+
     # -- transfer -------------------------------------------------------------------------------
+    @with_torch_threads
     def infer_task_representation(
         self,
         env_or_data: Any,
@@ -108,12 +187,14 @@ class RepresentationMixin:
         :param steps: random-policy env steps to collect when given an env.
         :param seed: seed of collection and inference (default: the model's).
         :param n_updates: optimisation steps on mu (default ``adapt_updates``).
-        :param progress_bar: show progress of collection and inference.
+        :param progress_bar: show progress bars of collection and inference (at ``verbose >= 1`` a
+            line per stage is printed either way).
         :return: the :class:`TaskRepresentation` (``weights``, ``z``, ``loss_curve``, ``source_errors``).
         """
         data, _ = self._transfer_data(env_or_data, steps, seed, progress_bar)
         return self._infer(data, seed, n_updates, progress_bar)
 
+    @with_torch_threads
     def adapt(
         self,
         env: Any,
@@ -133,7 +214,8 @@ class RepresentationMixin:
         :param steps: random-policy env steps to collect (paper: 50k).
         :param seed: seed of collection and inference (default: the model's).
         :param n_updates: optimisation steps on mu (default ``adapt_updates``).
-        :param progress_bar: show progress of collection and inference.
+        :param progress_bar: show progress bars of collection and inference (at ``verbose >= 1`` a
+            line per stage is printed either way).
         :return: the :class:`TaskRepresentation`.
         """
         data, vec_env = self._transfer_data(env, steps, seed, progress_bar)
@@ -174,17 +256,21 @@ class RepresentationMixin:
             self._check_layout(env_or_data.layout, env_or_data.task_id or "the data")
             return env_or_data, None
         check_int(steps, "steps", low=1, what="random-policy env steps to collect")
-        # one env instance (a TeamEnv or PettingZoo env) cannot be copied: collect from it alone
-        vec_env = self._make_vec_env(env_or_data, n_envs=self.n_envs if can_copy(env_or_data) else 1, seed=seed)
+        # an env instance gets copies when it can be rebuilt, else it runs alone (_make_vec_env)
+        vec_env = self._make_vec_env(env_or_data, seed=seed)
         task_id = task_id_of(env_or_data, vec_env, default="unseen-task")
         # a clear error before spending time on collection
         self._check_layout(task_layout(vec_env), task_id)
+        if self.verbose >= 1:
+            print(f"Transfer: collecting {steps} random-policy steps on {task_id}")
         data = collect_random_transitions(vec_env, steps, seed=seed, progress_bar=progress_bar, task_id=task_id)
         return data, vec_env
 
     def _infer(self, data: TransitionData, seed: int | None, n_updates: int | None, progress_bar: bool) -> TaskRepresentation:
         n_updates = self.adapt_updates if n_updates is None else check_int(n_updates, "n_updates", low=1, what="steps on mu")
         source_zs = {task_id: info.z for task_id, info in self.task_registry.items() if info.is_source}
+        if self.verbose >= 1:
+            print(f"Transfer: inferring mu over {len(source_zs)} sources ({n_updates or self.adapt_updates} steps)")
         return infer_with_explainer(
             self.explainer,
             data,
