@@ -192,6 +192,7 @@ class TeamEnv(gym.Env):
 
     # -- gymnasium API --------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict]:
+        """Start an episode: ``({"obs", "state", "action_mask"}, {})``."""
         super().reset(seed=seed)
         self._t = 0
         if self._core is not None:
@@ -206,6 +207,10 @@ class TeamEnv(gym.Env):
         return self._team_obs(obs, infos), {}
 
     def step(self, actions: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """One joint step: ``(observation, team reward, terminated, truncated, info)``.
+
+        :param actions: one action per agent (``[n_agents]`` integers inside the action mask).
+        """
         actions = self._check_actions(actions)
         self._t += 1
         if self._core is not None:
