@@ -71,21 +71,25 @@ def rollout(model: MATTAR, task_id: str, goal: tuple[int, int], seed: int = 0) -
     return np.stack(path), success
 
 
-def train(method: str, profile: dict, seed: int, verbose: int, threads: int = 1) -> MATTAR:
+def train(method: str, profile: dict, seed: int, verbose: int, threads: int = 1, progress: bool = False) -> MATTAR:
     kwargs = dict(TRAIN_KWARGS, repr_steps=profile["repr_steps"], repr_updates=profile["repr_updates"], n_threads=threads)
     if method == "w/o task rep.":
         kwargs["use_task_rep"] = False
     elif method == "0 task rep.":
         kwargs["task_rep"] = "zero"
     model = MATTAR("PINPolicy", SOURCES, seed=seed, verbose=verbose, **kwargs)
-    model.learn(profile["steps"], progress_bar=verbose > 0)
+    phase1 = f"phase 1: {profile['repr_steps']} random steps per goal, <= {profile['repr_updates']} explainer updates; "
+    print(f"[{method}] training: {phase1 if model.use_task_rep else ''}{profile['steps']} policy steps", flush=True)
+    model.learn(profile["steps"], progress_bar=progress)
     return model
 
 
-def zero_shot(model: MATTAR, unseen: str, profile: dict, seed: int, n_episodes: int) -> tuple[dict, object]:
+def zero_shot(
+    model: MATTAR, unseen: str, profile: dict, seed: int, n_episodes: int, progress: bool = False
+) -> tuple[dict, object]:
     rep = None
     if model.use_task_rep:
-        rep = model.adapt(unseen, steps=profile["adapt_steps"], seed=seed)
+        rep = model.adapt(unseen, steps=profile["adapt_steps"], seed=seed, progress_bar=progress)
     return model.evaluate(unseen, n_episodes=n_episodes, seed=seed + 1), rep
 
 
@@ -247,7 +251,7 @@ def plot(out: str, rep, paths: dict, unseen: int, grid: int = 15) -> None:
     plt.close(fig)
 
 
-def main() -> None:
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="the small budget (a few minutes)")
     parser.add_argument("--unseen", type=int, default=3, help="unseen goal k, between source goals k and k+1")
@@ -259,17 +263,24 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads of MATTAR's work (its n_threads)")
     parser.add_argument("--out", default="case_study_out")
-    parser.add_argument("--verbose", type=int, default=0)
-    args = parser.parse_args()
+    parser.add_argument("--verbose", type=int, default=0, help="MATTAR's verbose (1: its logs)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return parser
+
+
+def main() -> None:
+    args = make_parser().parse_args()
     os.makedirs(args.out, exist_ok=True)
     profile = PROFILES["quick" if args.quick else "full"]
     unseen = f"mattar/Navigation-unseen-{args.unseen}-v0"
     print(f"Training MATTAR on {len(SOURCES)} Navigation goals ({profile['steps']} steps), unseen: {unseen}")
 
     start = time.time()
-    model = train("MATTAR", profile, args.seed, args.verbose, args.threads)
+    progress = not args.no_progress
+    model = train("MATTAR", profile, args.seed, args.verbose, args.threads, progress)
+    print("[MATTAR] evaluating on the sources, adapting to the unseen goal", flush=True)
     sources_eval = source_success(model, args.seed, args.episodes)
-    result, rep = zero_shot(model, unseen, profile, args.seed, args.episodes)
+    result, rep = zero_shot(model, unseen, profile, args.seed, args.episodes, progress)
     summary = {
         "profile": profile,
         "train_kwargs": TRAIN_KWARGS,
@@ -295,13 +306,14 @@ def main() -> None:
     plot(args.out, rep, paths, args.unseen)
 
     if args.all_unseen:
+        print("[MATTAR] adapting to all eight unseen goals", flush=True)
         success, weights = all_unseen(model, profile, args.seed, args.episodes, done={unseen: (result, rep)})
         summary["zero_shot_all_unseen"], summary["weights_all_unseen"] = {"MATTAR": success}, weights
         print("mu, top two, per unseen goal:", weights)
     if args.ablations:
         for method in ("w/o task rep.", "0 task rep."):
             t0 = time.time()
-            ablation = train(method, profile, args.seed, args.verbose, args.threads)
+            ablation = train(method, profile, args.seed, args.verbose, args.threads, progress)
             summary["source_success_by_method"][method] = source_success(ablation, args.seed, args.episodes)
             measured = zero_shot(ablation, unseen, profile, args.seed, args.episodes)
             summary["zero_shot"][method] = measured[0]["success_rate"]

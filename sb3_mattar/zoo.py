@@ -114,8 +114,8 @@ def _run_zoo(script: str, argv: list[str]) -> None:
         sys.argv = saved
 
 
-def adapt(argv: list[str]) -> dict[str, Any]:
-    """Load a trained model, adapt it to ``--env``, evaluate zero-shot and save the adapted model."""
+def adapt_parser() -> argparse.ArgumentParser:
+    """The command line of ``sb3_mattar.zoo adapt``."""
     parser = argparse.ArgumentParser(prog="sb3_mattar.zoo adapt", description=adapt.__doc__)
     parser.add_argument("--model", required=True, help="path to a trained MATTAR .zip")
     parser.add_argument("--env", required=True, help="gymnasium id of the unseen task, e.g. mattar/Spread-5-v0")
@@ -124,7 +124,12 @@ def adapt(argv: list[str]) -> dict[str, Any]:
     parser.add_argument("--output", default=None, help="where to save the adapted model (default: beside --model)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def adapt(argv: list[str]) -> dict[str, Any]:
+    """Load a trained model, adapt it to ``--env``, evaluate zero-shot and save the adapted model."""
+    args = adapt_parser().parse_args(argv)
 
     from sb3_mattar import MATTAR
 
