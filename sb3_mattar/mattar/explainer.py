@@ -404,10 +404,12 @@ def _apply_head(x: th.Tensor, params: list[th.Tensor]) -> th.Tensor:
     """
     w1, b1, w2, b2 = params
     if w1.dim() == 2:
-        return F.relu(x @ w1 + b1) @ w2 + b2
+        # one matmul with its bias per layer (a separate bias add would be one more pass over the hidden units)
+        hidden = F.relu(th.addmm(b1, x.reshape(-1, x.shape[-1]), w1), inplace=True)
+        return th.addmm(b2, hidden, w2).reshape(*x.shape[:-1], w2.shape[-1])
     # fold every sample of a task into one matrix: a broadcast matmul would copy the weights per sample
     flat = x.reshape(w1.shape[0], -1, x.shape[-1])
-    hidden = F.relu(th.baddbmm(b1.unsqueeze(1), flat, w1))
+    hidden = F.relu(th.baddbmm(b1.unsqueeze(1), flat, w1), inplace=True)
     return th.baddbmm(b2.unsqueeze(1), hidden, w2).reshape(*x.shape[:-1], w2.shape[-1])
 
 
