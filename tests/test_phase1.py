@@ -101,7 +101,7 @@ def test_phase_one_stops_early_once_the_validation_loss_converges(capsys):
     out = capsys.readouterr().out
     assert model.repr_history["updates"] < 2000 and model.repr_history["stopped_early"]
     assert "validation loss converged" in out and f"stopped after {model.repr_history['updates']} of 2000 updates" in out
-    with pytest.raises(ValueError, match="repr_patience must be None .* or an int >= 1"):
+    with pytest.raises(ValueError, match="repr_patience must be an int >= 1 \\(or None"):
         MATTAR("PINPolicy", SOURCES, repr_patience=0)
 
 

@@ -380,7 +380,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         check_number(self.lambda_loc, "lambda_loc", low=0.0, what="weight of the locality term")
         check_int(self.repr_updates, "repr_updates", low=1, what="explainer training steps in phase 1")
         if self.repr_patience is not None:
-            check_int(self.repr_patience, "repr_patience", low=1, what="held-out losses without a 1% gain")
+            check_int(self.repr_patience, "repr_patience", low=1, what="or None: held-out losses without a 1% gain")
         check_int(self.repr_batch_size, "repr_batch_size", low=1, what="transitions per source task per step")
         check_number(self.repr_learning_rate, "repr_learning_rate", low=0.0, low_open=True)
         check_int(self.adapt_updates, "adapt_updates", low=1, what="optimisation steps on mu")
