@@ -21,6 +21,7 @@ import numpy as np
 import torch as th
 from _common import save_json  # noqa: E402  (the benchmarks folder)
 
+from sb3_mattar.common.utils import torch_threads
 from sb3_mattar.common.vec_env import make_team_vec_env
 from sb3_mattar.mattar.explainer import (
     RepresentationExplainer,
@@ -96,7 +97,11 @@ def main() -> None:
     args = parser.parse_args()
     if args.quick:
         args.repr_steps, args.updates, args.infer_updates = 5_000, 50, 50
-    th.set_num_threads(args.threads)
+    with torch_threads(args.threads):
+        run(args)
+
+
+def run(args: argparse.Namespace) -> None:
     results = {
         "machine": f"{platform.machine()}, {os.cpu_count()} cores (shared with other jobs while measured)",
         "torch_threads": args.threads,

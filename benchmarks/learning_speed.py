@@ -119,7 +119,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     }
     loaded = load_checkpoint(folder, sources)
     if loaded is None:
-        model = MATTAR("PINPolicy", sources, seed=args.seed, verbose=0, **METHODS[args.method], **overrides)
+        model = MATTAR(
+            "PINPolicy", sources, seed=args.seed, verbose=0, n_threads=args.threads, **METHODS[args.method], **overrides
+        )
         state = {"spec": spec, "curve": [], "train_wall_s": 0.0, "phase1_wall_s": None, "resumes": 0, "commits": []}
     else:
         model, state = loaded

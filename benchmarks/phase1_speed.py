@@ -1,13 +1,12 @@
 """Phase 1 at the library's defaults, end to end through ``learn()``, and the mu it leads to.
 
-Phase 1 on Spread 2/4/7/9: 50k random-policy steps per source (plus the held-out steps), then at
-most 2000 explainer updates of 256 transitions per source, stopping early once the held-out loss
-has not improved by 1% in three evaluations 100 updates apart (``repr_patience=3``). Target: <= 5
-minutes on a 2-core CPU. Then ``adapt("mattar/Spread-5-v0", steps=50_000)`` (target: <= 60 s) and
-its mu.
+Phase 1 on Spread 2/4/7/9: 50k random-policy steps per source (plus the held-out steps), then
+2000 explainer updates of 256 transitions per source (``--patience 3``: stop early once the held-out
+loss has not improved by 1% in three evaluations 100 updates apart). Target: <= 5 minutes on a 2-core
+CPU. Then ``adapt("mattar/Spread-5-v0", steps=50_000)`` (target: <= 60 s) and its mu.
 
-    python benchmarks/phase1_speed.py                      # the defaults
-    python benchmarks/phase1_speed.py --patience 0         # no early stop: all 2000 updates
+    python benchmarks/phase1_speed.py                      # the defaults (no early stop)
+    python benchmarks/phase1_speed.py --patience 3         # early stop
     python benchmarks/phase1_speed.py --quick              # small budgets, a smoke run
 
 Writes ``benchmarks/results/phase1_speed.json`` (with the load average while it ran: the machine is
@@ -32,7 +31,7 @@ def main() -> None:
     parser.add_argument("--unseen", nargs="+", type=int, default=[5], help="Spread sizes to adapt to (the first is timed)")
     parser.add_argument("--repr-steps", type=int, default=50_000)
     parser.add_argument("--repr-updates", type=int, default=2000)
-    parser.add_argument("--patience", type=int, default=3, help="repr_patience; 0: no early stop")
+    parser.add_argument("--patience", type=int, default=0, help="repr_patience; 0: no early stop (the default)")
     parser.add_argument("--adapt-steps", type=int, default=50_000)
     parser.add_argument("--threads", type=int, default=1, help="MATTAR's n_threads")
     parser.add_argument("--seed", type=int, default=0)

@@ -48,9 +48,17 @@ SOURCE_SETS = {
 
 
 def measure(task: str, threads: int, steps: int, n_envs: int, n_updates: int, seed: int = 0) -> dict:
-    th.set_num_threads(threads)
+    th.set_num_threads(threads)  # for model.train() called directly; learn() uses the model's n_threads
     model = MATTAR(
-        "PINPolicy", task, n_envs=n_envs, batch_size=32, gradient_steps=1.0, seed=seed, repr_steps=1000, repr_updates=20
+        "PINPolicy",
+        task,
+        n_envs=n_envs,
+        batch_size=32,
+        gradient_steps=1.0,
+        seed=seed,
+        repr_steps=1000,
+        repr_updates=20,
+        n_threads=threads,
     )
     # warm up: fill the buffer past one batch (training starts at 32 episodes), then time
     limit = model.get_task(task).episode_limit
@@ -88,7 +96,9 @@ def measure_sources(family: str, threads: int, steps: int, n_envs: int, n_update
     tasks = SOURCE_SETS[family]
     out: dict = {"family": family, "tasks": tasks, "torch_threads": threads, "n_envs": n_envs}
     # fill every buffer past one batch without updating (the batch cannot be sampled yet)
-    model = MATTAR("PINPolicy", tasks, use_task_rep=False, n_envs=n_envs, batch_size=10**6, buffer_size=200, seed=seed)
+    model = MATTAR(
+        "PINPolicy", tasks, use_task_rep=False, n_envs=n_envs, batch_size=10**6, buffer_size=200, seed=seed, n_threads=threads
+    )
     limit = max(model.get_task(t).episode_limit for t in tasks)
     model.learn(40 * len(tasks) * limit)
     per_task = {}

@@ -43,9 +43,9 @@ Every argument below this note is rl-zoo's own; MATTAR adds:
                 n_threads (torch threads inside MATTAR's work, default 1; rl-zoo's --num-threads
                 sets torch's for the rest). -params key:value overrides any of them.
   phase 1       before the first policy step, MATTAR collects repr_steps random-policy steps per
-                source (default 50000) and trains its representation explainer for at most
-                repr_updates updates (default 2000; it stops once the held-out loss stops
-                improving). This budget is its own: -n / n_timesteps counts the policy's steps only.
+                source (default 50000) and trains its representation explainer for repr_updates
+                updates (default 2000; repr_patience:3 stops once the held-out loss stops improving).
+                This budget is its own: -n / n_timesteps counts the policy's steps only.
                 With -params repr_steps:5000 repr_updates:300 phase 1 takes about a minute.
   after training  python -m sb3_mattar.zoo adapt --model logs/mattar/<run>/<env>.zip --env <unseen id>
                 infers the unseen task's representation, evaluates zero-shot and saves the adapted model.

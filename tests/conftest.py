@@ -7,12 +7,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
+from sb3_mattar.common.utils import torch_threads
 
 MOVES = np.array([[0, 0], [0, 1], [0, -1], [1, 0], [-1, 0]])
 
@@ -127,7 +127,5 @@ def make_mock_vec_env(n_envs: int = 2, **kwargs: Any) -> DummyVecEnv:
 @pytest.fixture(autouse=True, scope="session")
 def _single_thread():
     # the CI machine has 2 shared cores: one torch thread avoids oversubscription and keeps runs reproducible
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+    with torch_threads(1):
+        yield

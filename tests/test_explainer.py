@@ -11,6 +11,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_mattar.common.layout import EntityGroup, LayoutError
+from sb3_mattar.common.utils import torch_threads
 from sb3_mattar.mattar.explainer import (
     ExplainerHistory,
     RepresentationExplainer,
@@ -31,10 +32,8 @@ from tests._explainer_mocks import MockTargets
 @pytest.fixture(autouse=True)
 def one_thread():
     # two intra-op threads on a busy 2-core machine spin against each other (10x slower here)
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+    with torch_threads(1):
+        yield
 
 
 def _targets_data(n_agents: int = 3, n_steps: int = 400, seed: int = 0) -> TransitionData:
@@ -402,13 +401,8 @@ def small_navigation():
         return _navigation_explainer(steps=8_000, updates=400, batch_size=128)
 
 
-class _one_thread:
-    def __enter__(self):
-        self.threads = th.get_num_threads()
-        th.set_num_threads(1)
-
-    def __exit__(self, *exc):
-        th.set_num_threads(self.threads)
+def _one_thread():
+    return torch_threads(1)
 
 
 def test_navigation_unseen_goal_weights_nearest_sources(small_navigation):

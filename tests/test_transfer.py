@@ -25,13 +25,8 @@ SMALL = {
 
 @pytest.fixture(scope="module")
 def trained():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    try:
-        model = MATTAR("PINPolicy", SOURCES, **SMALL)
-        model.learn(300)
-    finally:
-        th.set_num_threads(threads)
+    model = MATTAR("PINPolicy", SOURCES, **SMALL)  # n_threads=1: one torch thread inside learn()
+    model.learn(300)
     return model
 
 

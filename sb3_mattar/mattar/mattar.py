@@ -191,8 +191,11 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
     :param repr_updates: explainer training steps in phase 1 (each sums the loss over all sources), at
         most: with ``repr_patience`` phase 1 stops once the validation loss has converged.
     :param repr_patience: phase 1 measures the explainer's loss on held-out random-policy steps
-        every 100 updates and stops after ``repr_patience`` measurements in a row without a 1%
-        improvement on the best; None always runs ``repr_updates`` updates.
+        every 100 updates (``repr/val_loss``) and, with an int, stops after ``repr_patience``
+        measurements in a row without a 1% improvement on the best. None (default) always runs
+        ``repr_updates`` updates: on Spread 2/4/7/9 the held-out loss was flat after 100-400 updates
+        while mu on the unseen sizes still changed (``benchmarks/phase1_checkpoints.py``), and
+        stopping at 400 put Spread-5's mu on Spread-9 (``benchmarks/phase1_speed.py --patience 3``).
     :param repr_batch_size: transitions per source task per explainer training step.
     :param repr_learning_rate: Adam learning rate of the explainer.
     :param adapt_updates: optimisation steps on mu when inferring a task's representation.
@@ -248,7 +251,7 @@ class MATTAR(RepresentationMixin, BaseAlgorithm):
         lambda_h: float = 0.1,
         lambda_loc: float = 1.0,
         repr_updates: int = 2000,
-        repr_patience: int | None = 3,
+        repr_patience: int | None = None,
         repr_batch_size: int = 256,
         repr_learning_rate: float = 1e-3,
         adapt_updates: int = 300,

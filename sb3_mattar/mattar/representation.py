@@ -83,7 +83,7 @@ class RepresentationMixin:
         The source z stay fixed (they were set at registration); only theta learns. Runs once, the
         first time ``learn()`` is called with ``use_task_rep=True``. A held-out set of random-policy
         steps per source (from a fresh copy of the task when it is given by id) gives the
-        validation loss that stops training early (``repr_patience``).
+        validation loss (``repr/val_loss``), which stops training early with ``repr_patience``.
 
         :param progress_bar: show progress bars (collection, explainer updates).
         :param total_timesteps: phase 2's budget, only to say that phase 1's is separate.
