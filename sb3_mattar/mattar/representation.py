@@ -95,8 +95,8 @@ class RepresentationMixin:
         if self.verbose >= 1:
             print(
                 f"Phase 1 (task representations): {len(sources)} source tasks x {self.repr_steps} random-policy steps "
-                f"(+{n_val} held out), then at most {self.repr_updates} explainer updates. This budget is its own "
-                "(repr_steps, repr_updates)"
+                f"(+{n_val} held out), then {'at most ' if self.repr_patience else ''}{self.repr_updates} explainer "
+                "updates. This budget is its own (repr_steps, repr_updates)"
                 + (f": total_timesteps={total_timesteps} counts phase 2 only" if total_timesteps is not None else "")
             )
         logger = getattr(self, "_logger", None)  # None when phase 1 is run by hand, outside learn()
