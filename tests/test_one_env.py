@@ -38,11 +38,11 @@ def test_parallel_env_instance_learn_env_adapt_and_infer():
     model.learn(200)
     # an unseen team size given as one PettingZoo instance, then fine-tuned with learn(env=instance)
     unseen = TeamEnv(Rendezvous(n_agents=3), task_id="rendezvous-3")
-    rep = model.infer_task_representation(unseen, steps=200)
+    rep = model.infer_task_representation(unseen, steps=200, n_updates=5)
     assert rep.task_id == "rendezvous-3" and "rendezvous-3" not in model.task_registry
-    rep = model.adapt(unseen, steps=200)
+    rep = model.adapt(unseen, steps=200, n_updates=5)
     assert set(rep.weights) == {"rendezvous"} and "rendezvous-3" in model.task_registry
-    model.learn(200, env=unseen)
+    model.learn(100, env=unseen)
     assert model.training_task_ids == ["rendezvous-3"] and model.n_envs == 8
 
 
@@ -70,7 +70,7 @@ def test_adapt_to_gym_make_with_a_goal_at_the_defaults(capsys):
     model.learn(200)
     unseen = gym.make("mattar/Navigation-v0", goal=(12, 10))
     model.verbose = 1
-    rep = model.adapt(unseen, steps=400)
+    rep = model.adapt(unseen, steps=400, n_updates=10)
     out = capsys.readouterr().out
     assert "8 fresh copies of its task in one TeamVecEnv" in out and "Transfer: inferring mu over 2 sources" in out
     assert rep.task_id == "mattar/Navigation-v0?goal=12,10" and rep.task_id in model.task_registry

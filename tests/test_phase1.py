@@ -12,9 +12,16 @@ from stable_baselines3.common.logger import configure
 
 from sb3_mattar import MATTAR
 from sb3_mattar.common.utils import torch_threads
+from sb3_mattar.mattar import representation
 
 SOURCES = ["mattar/Spread-2-v0", "mattar/Spread-3-v0"]
 SMALL = {"n_envs": 2, "batch_size": 4, "buffer_size": 40, "repr_steps": 300, "repr_updates": 12, "seed": 0}
+
+
+@pytest.fixture
+def eval_every_5(monkeypatch):
+    # phase 1 measures its held-out loss every 100 updates; every 5 keeps these tests short
+    monkeypatch.setattr(representation, "REPR_EVAL_INTERVAL", 5)
 
 
 class ThreadsSeen(BaseCallback):
@@ -35,7 +42,7 @@ def two_threads():
 
 
 def test_library_work_uses_n_threads_and_restores_the_callers(two_threads):
-    model = MATTAR("PINPolicy", SOURCES, **SMALL)
+    model = MATTAR("PINPolicy", SOURCES, **{**SMALL, "repr_updates": 2})
     callback = ThreadsSeen()
     model.learn(100, callback=callback)
     assert callback.seen == {1} and th.get_num_threads() == 2
@@ -47,9 +54,9 @@ def test_library_work_uses_n_threads_and_restores_the_callers(two_threads):
     model.adapt("mattar/Spread-4-v0", steps=100, n_updates=2)
     assert th.get_num_threads() == 2
     # None leaves torch's setting alone
-    untouched = MATTAR("PINPolicy", SOURCES, n_threads=None, **SMALL)
+    untouched = MATTAR("PINPolicy", SOURCES[0], n_threads=None, use_task_rep=False, **SMALL)
     callback = ThreadsSeen()
-    untouched.learn(50, callback=callback)
+    untouched.learn(20, callback=callback)
     assert callback.seen == {2}
 
 
@@ -80,22 +87,22 @@ def test_phase_one_logs_under_repr_in_the_same_run_as_phase_two(tmp_path):
     assert expected <= tags, sorted(tags)
 
 
-def test_phase_one_logs_to_a_custom_logger_and_records_its_history(tmp_path):
-    model = MATTAR("PINPolicy", SOURCES, **{**SMALL, "repr_updates": 250})
+def test_phase_one_logs_to_a_custom_logger_and_records_its_history(tmp_path, eval_every_5):
+    model = MATTAR("PINPolicy", SOURCES, **SMALL)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(100)
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
     assert {"repr/loss", "repr/val_loss", "repr/updates"} <= set(header)
     history = model.repr_history
-    assert history["updates"] == 250 and not history["stopped_early"]
-    assert [update for update, _ in history["validation"]] == [100, 200, 250]
+    assert history["updates"] == 12 and not history["stopped_early"]
+    assert [update for update, _ in history["validation"]] == [5, 10, 12]
     assert set(history["validation"][0][1]) == set(SOURCES)
     model.save(tmp_path / "model")
     assert MATTAR.load(tmp_path / "model").repr_history == history
 
 
-def test_phase_one_stops_early_once_the_validation_loss_converges(capsys):
-    # with every evaluation counted as "no improvement" past the first, patience 1 stops at the second one
+def test_phase_one_stops_early_once_the_validation_loss_converges(capsys, eval_every_5):
+    # a held-out loss that does not fall by 1% within 5 updates (patience 1) stops phase 1 long before 2000
     model = MATTAR("PINPolicy", SOURCES, verbose=1, repr_patience=1, **{**SMALL, "repr_updates": 2000})
     model.learn(50)
     out = capsys.readouterr().out

@@ -232,7 +232,7 @@ def test_task_rep_options():
 
 def test_setup_representation_hook_runs_once(monkeypatch):
     calls = []
-    monkeypatch.setattr(MATTAR, "_setup_representation", lambda self: calls.append(1))
+    monkeypatch.setattr(MATTAR, "_setup_representation", lambda self, **kwargs: calls.append(1))
     model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **FAST)
     model.learn(50)
     model.learn(50)
