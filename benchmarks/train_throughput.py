@@ -95,9 +95,17 @@ def measure_sources(family: str, threads: int, steps: int, n_envs: int, n_update
     th.set_num_threads(threads)
     tasks = SOURCE_SETS[family]
     out: dict = {"family": family, "tasks": tasks, "torch_threads": threads, "n_envs": n_envs}
-    # fill every buffer past one batch without updating (the batch cannot be sampled yet)
+    # fill every buffer past one batch without updating (a vanishing replay ratio owes no update yet)
     model = MATTAR(
-        "PINPolicy", tasks, use_task_rep=False, n_envs=n_envs, batch_size=10**6, buffer_size=200, seed=seed, n_threads=threads
+        "PINPolicy",
+        tasks,
+        use_task_rep=False,
+        n_envs=n_envs,
+        batch_size=32,
+        buffer_size=200,
+        gradient_steps=1e-6,
+        seed=seed,
+        n_threads=threads,
     )
     limit = max(model.get_task(t).episode_limit for t in tasks)
     model.learn(40 * len(tasks) * limit)
@@ -113,7 +121,7 @@ def measure_sources(family: str, threads: int, steps: int, n_envs: int, n_update
     out["ms_per_update_mean_over_tasks"] = round(sum(per_task.values()) / len(per_task), 1)
     out["ms_per_summed_update"] = round((time.perf_counter() - start) / max(1, n_updates // 4) * 1000, 1)
     for ratio in (1.0, 0.25):
-        model.batch_size, model.gradient_steps = 32, ratio
+        model.gradient_steps = ratio
         before_steps, before_updates = model.num_timesteps, model._n_updates
         start = time.perf_counter()
         model.learn(steps, reset_num_timesteps=False)
