@@ -50,7 +50,7 @@ def test_train_enjoy_adapt(tmp_path):
     )
     out = zoo(
         "train", "--algo", "mattar", "--env", "mattar/Spread-2-v0", "-conf", str(conf), "--seed", "0",
-        "--eval-freq", "200", "--eval-episodes", "2", "-params", *TINY.split(), cwd=tmp_path,
+        "--eval-freq", "40", "--eval-episodes", "2", "-params", *TINY.split(), cwd=tmp_path,
     )  # fmt: skip
     run = tmp_path / "logs" / "mattar" / "mattar-Spread-2-v0_1"
     model_path = run / "mattar-Spread-2-v0.zip"
