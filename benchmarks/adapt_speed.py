@@ -23,13 +23,11 @@ from _common import save_json  # noqa: E402  (the benchmarks folder)
 
 from sb3_mattar.common.utils import torch_threads
 from sb3_mattar.common.vec_env import make_team_vec_env
-from sb3_mattar.mattar.explainer import (
-    RepresentationExplainer,
-    collect_random_transitions,
-    infer_task_representation,
-    train_explainer,
-)
+from sb3_mattar.mattar.explainer import RepresentationExplainer
+from sb3_mattar.mattar.phase1 import train_explainer
 from sb3_mattar.mattar.task_rep import orthonormal_representations
+from sb3_mattar.mattar.transfer import infer_task_representation
+from sb3_mattar.mattar.transitions import collect_random_transitions
 
 SOURCES = (2, 4, 7, 9)
 

@@ -135,8 +135,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     state["commits"].append(args.commit or _commit(REPO))
     if model.use_task_rep and not model.representation_ready:
         start = time.perf_counter()
-        model._setup_representation()
-        model.representation_ready = True
+        model.learn_task_representations()
         state["phase1_wall_s"] = time.perf_counter() - start
         print(f"phase 1: {state['phase1_wall_s']:.0f} s", flush=True)
         save_checkpoint(model, folder, state)

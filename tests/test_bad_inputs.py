@@ -22,7 +22,9 @@ from sb3_mattar.common.layout import EntityGroup, EntityLayout
 from sb3_mattar.common.team_env import TaskContractError, TeamEnv
 from sb3_mattar.common.validation import NonFiniteError
 from sb3_mattar.common.vec_env import make_team_vec_env
-from sb3_mattar.mattar.explainer import collect_random_transitions, infer_task_representation, train_explainer
+from sb3_mattar.mattar.phase1 import train_explainer
+from sb3_mattar.mattar.transfer import infer_task_representation
+from sb3_mattar.mattar.transitions import collect_random_transitions
 from tests._settings import FAST
 
 TASK = "mattar/Spread-2-v0"

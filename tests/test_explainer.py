@@ -12,20 +12,11 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_mattar.common.layout import EntityGroup, LayoutError
 from sb3_mattar.common.utils import torch_threads
-from sb3_mattar.mattar.explainer import (
-    ExplainerHistory,
-    RepresentationExplainer,
-    TransitionData,
-    _Attention,
-    _tokens,
-    collect_random_transitions,
-    infer_task_representation,
-    prediction_error,
-    sample_masked_actions,
-    stack_batches,
-    train_explainer,
-)
+from sb3_mattar.mattar.explainer import RepresentationExplainer, _Attention, _tokens, prediction_error
+from sb3_mattar.mattar.phase1 import ExplainerHistory, stack_batches, train_explainer
 from sb3_mattar.mattar.task_rep import TaskRepresentation, orthonormal_representations
+from sb3_mattar.mattar.transfer import infer_task_representation
+from sb3_mattar.mattar.transitions import TransitionData, collect_random_transitions, sample_masked_actions
 from tests._explainer_mocks import MockTargets
 
 

@@ -134,13 +134,13 @@ def _nearest_landmark_moves(obs: np.ndarray, layout: EntityLayout) -> tuple[np.n
 def test_agent_network_can_find_the_nearest_landmark(task):
     """Capacity probe: trained supervised on random-policy observations, the agent network predicts the move
     toward the nearest landmark. Keys linear in the raw tokens cannot (score linear in the offset: ~0.5-0.6)."""
-    from sb3_mattar.common.utils import task_layout
+    from sb3_mattar.common.tasks import get_layout
     from sb3_mattar.common.vec_env import make_team_vec_env
 
     th.manual_seed(0)
     rng = np.random.default_rng(0)
     vec = make_team_vec_env(task, n_envs=8, seed=0)
-    layout = task_layout(vec)
+    layout = get_layout(vec)
     obs, samples = vec.reset(), []
     for _ in range(1000):
         samples.append(obs["obs"].reshape(-1, layout.obs_dim))

@@ -7,7 +7,7 @@ import pytest
 import torch as th
 
 from sb3_mattar import MATTAR, EntityGroup, EntityLayout, LayoutError, TaskRepresentation
-from sb3_mattar.mattar.explainer import TransitionData
+from sb3_mattar.mattar.transitions import TransitionData
 
 SOURCES = ["mattar/Navigation-0-v0", "mattar/Navigation-2-v0"]
 SMALL = {
@@ -68,7 +68,7 @@ def test_inferring_on_a_source_points_at_it(trained):
 
 def test_infer_from_data_does_not_register(trained):
     from sb3_mattar.common.vec_env import make_team_vec_env
-    from sb3_mattar.mattar.explainer import collect_random_transitions
+    from sb3_mattar.mattar.transitions import collect_random_transitions
 
     data = collect_random_transitions(make_team_vec_env("mattar/Navigation-unseen-4-v0", n_envs=4), 800, seed=1)
     assert isinstance(data, TransitionData)
@@ -79,7 +79,8 @@ def test_infer_from_data_does_not_register(trained):
 
 def test_lambda_loc_reaches_the_inference(trained):
     from sb3_mattar.common.vec_env import make_team_vec_env
-    from sb3_mattar.mattar.explainer import collect_random_transitions, infer_task_representation
+    from sb3_mattar.mattar.transfer import infer_task_representation
+    from sb3_mattar.mattar.transitions import collect_random_transitions
 
     data = collect_random_transitions(make_team_vec_env("mattar/Navigation-unseen-1-v0", n_envs=4), 800, seed=1)
     zs = {s: trained.get_task(s).z for s in SOURCES}

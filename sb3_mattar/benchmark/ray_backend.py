@@ -14,7 +14,7 @@ import tempfile
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-from sb3_mattar.benchmark.spec import RunSpec
+from sb3_mattar.benchmark.spec import RunSpec, execute
 
 
 def import_ray() -> Any:
@@ -30,8 +30,6 @@ def import_ray() -> Any:
 
 def _run_in_scratch(run_fn: Any, spec: RunSpec) -> tuple[dict[str, Any], dict[str, bytes]]:
     # Runs on a Ray worker; Ray gives each task one CPU, and MATTAR works with its n_threads (default 1).
-    from sb3_mattar.benchmark.runner import execute
-
     with tempfile.TemporaryDirectory(prefix=f"sb3_mattar_{spec.name}_") as scratch:
         result = execute(run_fn, spec, scratch)
         files = {}

@@ -18,44 +18,17 @@ import json
 import multiprocessing
 import os
 import threading
-import time
 import traceback
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 from tqdm.auto import tqdm
 
-from sb3_mattar.benchmark.spec import RESULT_FILE, RunSpec, git_commit, load_finished, package_versions, run_dir, write_json
-
-# A run function: does one run, may write files (a saved model) into the folder it is given,
-# and returns the run's raw figures as a JSON-serialisable dict.
-RunFn = Callable[[RunSpec, str], dict[str, Any]]
+from sb3_mattar.benchmark.spec import RESULT_FILE, RunFn, RunSpec, execute, load_finished, run_dir, write_json
 
 
 class RunFailedError(RuntimeError):
     """One or more runs of a grid raised; the others were finished and stored."""
-
-
-def execute(run_fn: RunFn, spec: RunSpec, folder: str) -> dict[str, Any]:
-    """Do one run and wrap its figures with what makes them reproducible.
-
-    :param run_fn: the run function.
-    :param spec: the run.
-    :param folder: where the run may write its files.
-    :return: the full result: ``spec``, ``figures`` (what ``run_fn`` returned), package
-        versions, git commit, wall time and ``complete=True``.
-    """
-    os.makedirs(folder, exist_ok=True)
-    start = time.perf_counter()
-    figures = run_fn(spec, folder)
-    return {
-        "complete": True,
-        "spec": spec.to_dict(),
-        "figures": figures,
-        "versions": package_versions(),
-        "git_commit": git_commit(),
-        "wall_time_s": time.perf_counter() - start,
-    }
 
 
 def _local_results(

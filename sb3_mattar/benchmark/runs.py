@@ -135,12 +135,12 @@ def learn_on(model: Any, task: str, steps: int, callback: BaseCallback) -> None:
 
 def register_z(model: Any, task: str, z: Sequence[float]) -> None:
     """Register ``task`` in ``model`` with a given representation ``z`` (not a source: z stays fixed)."""
-    from sb3_mattar.common.utils import make_task_vec_env, task_episode_limit, task_layout
+    from sb3_mattar.common.tasks import get_layout, make_task_vec_env, task_episode_limit
 
     vec_env = make_task_vec_env(task, n_envs=1)
     try:
         model.register_task(
-            task, np.asarray(z, dtype=np.float32), layout=task_layout(vec_env), episode_limit=task_episode_limit(vec_env)
+            task, np.asarray(z, dtype=np.float32), layout=get_layout(vec_env), episode_limit=task_episode_limit(vec_env)
         )
     finally:
         vec_env.close()

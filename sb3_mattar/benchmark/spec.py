@@ -6,6 +6,8 @@ import dataclasses
 import json
 import os
 import subprocess
+import time
+from collections.abc import Callable
 from importlib import metadata
 from typing import Any
 
@@ -138,3 +140,30 @@ def git_commit() -> str | None:
         return None
     commit = out.stdout.strip()
     return commit or None
+
+
+# A run function: does one run, may write files (a saved model) into the folder it is given,
+# and returns the run's raw figures as a JSON-serialisable dict.
+RunFn = Callable[[RunSpec, str], dict[str, Any]]
+
+
+def execute(run_fn: RunFn, spec: RunSpec, folder: str) -> dict[str, Any]:
+    """Do one run and wrap its figures with what makes them reproducible.
+
+    :param run_fn: the run function.
+    :param spec: the run.
+    :param folder: where the run may write its files.
+    :return: the full result: ``spec``, ``figures`` (what ``run_fn`` returned), package
+        versions, git commit, wall time and ``complete=True``.
+    """
+    os.makedirs(folder, exist_ok=True)
+    start = time.perf_counter()
+    figures = run_fn(spec, folder)
+    return {
+        "complete": True,
+        "spec": spec.to_dict(),
+        "figures": figures,
+        "versions": package_versions(),
+        "git_commit": git_commit(),
+        "wall_time_s": time.perf_counter() - start,
+    }

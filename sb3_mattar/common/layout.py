@@ -191,9 +191,7 @@ class EntityLayout:
                 raise LayoutError(f"{kind} differ: {sorted(a)} in {name} but {sorted(b)} in {other_name}")
         for attr in ("n_basic_actions", "target_group", "agent_state_group"):
             if getattr(self, attr) != getattr(other, attr):
-                raise LayoutError(
-                    f"{attr} is {getattr(self, attr)!r} in {name} but {getattr(other, attr)!r} in {other_name}"
-                )
+                raise LayoutError(f"{attr} is {getattr(self, attr)!r} in {name} but {getattr(other, attr)!r} in {other_name}")
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable description (saved with a model)."""

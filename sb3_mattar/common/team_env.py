@@ -34,6 +34,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from sb3_mattar.common.batched import BatchedParallelEnv
 from sb3_mattar.common.layout import EntityLayout
 from sb3_mattar.common.validation import NonFiniteError, check_finite_array, check_mask
 
@@ -109,8 +110,6 @@ class TeamEnv(gym.Env):
         self.layout = self._resolve_layout(layout, obs_dim, state_dim)
         self.observation_space, self.action_space = team_spaces(self.layout)
         # our own batched families: step the core directly, no per-agent dicts
-        from sb3_mattar.envs.base import BatchedParallelEnv
-
         self._core = parallel_env.core if isinstance(parallel_env, BatchedParallelEnv) else None
         self._mask: np.ndarray = np.ones((self.n_agents, self.n_actions), dtype=np.int8)
         self._agent_range = np.arange(self.n_agents)

@@ -1,6 +1,6 @@
 """TeamVecEnv: n_envs copies of one of our numpy task families as a single SB3 VecEnv.
 
-All copies step in one vectorised numpy call (see :class:`~sb3_mattar.envs.base.BatchedTaskCore`).
+All copies step in one vectorised numpy call (see :class:`~sb3_mattar.common.batched.BatchedTaskCore`).
 It follows SB3's VecEnv conventions: done copies reset themselves, ``infos[i]["terminal_observation"]``
 holds the last observation, ``infos[i]["TimeLimit.truncated"]`` marks a time limit, and at the end of
 an episode ``infos[i]["is_success"]`` and ``infos[i]["episode"] = {"r", "l", "t"}`` (as SB3's
@@ -25,10 +25,9 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
+from sb3_mattar.common.batched import BatchedParallelEnv, BatchedTaskCore
 from sb3_mattar.common.layout import EntityLayout
 from sb3_mattar.common.team_env import TaskContractError, TeamEnv, is_team_space, team_spaces
-from sb3_mattar.envs import TASKS, make_parallel_env
-from sb3_mattar.envs.base import BatchedParallelEnv, BatchedTaskCore
 
 
 class TeamVecEnv(VecEnv):
@@ -196,8 +195,8 @@ class TeamVecEnv(VecEnv):
 
 def _batched_core(env: Any, n_envs: int, env_kwargs: dict[str, Any] | None) -> BatchedTaskCore:
     if isinstance(env, str):
-        penv = make_parallel_env(env, **(env_kwargs or {}))
-        if not isinstance(penv, BatchedParallelEnv):
+        penv = _batched_family(env, env_kwargs)
+        if penv is None:
             raise TypeError(f"task {env!r} has no batched core; use make_team_vec_env({env!r}) for a DummyVecEnv")
         return penv.core.spawn(n_envs)
     if isinstance(env, BatchedParallelEnv):
@@ -212,9 +211,24 @@ def _batched_core(env: Any, n_envs: int, env_kwargs: dict[str, Any] | None) -> B
     )
 
 
-def _is_batched_task(env_id: str) -> bool:
-    entry = TASKS.get(env_id)
-    return entry is not None and isinstance(entry[0], type) and issubclass(entry[0], BatchedParallelEnv)
+def _batched_family(env_id: str, env_kwargs: dict[str, Any] | None) -> BatchedParallelEnv | None:
+    """The batched family env behind a gymnasium id, or None when the id makes anything else.
+
+    Task ids are looked up in gymnasium's registry (:mod:`sb3_mattar.envs` registers ours), so this
+    layer needs no table of tasks. Only ids whose entry point lives in this package are built to
+    look inside: a user's own id is never made twice.
+    """
+    try:
+        spec = gym.spec(env_id)
+    except gym.error.Error:
+        return None
+    if not (isinstance(spec.entry_point, str) and spec.entry_point.startswith("sb3_mattar.")):
+        return None
+    probe = gym.make(env_id, **(env_kwargs or {}))
+    penv = _batched_team_env(probe.unwrapped)
+    if penv is None:
+        probe.close()
+    return penv
 
 
 class EnvCopyError(ValueError):
@@ -309,8 +323,9 @@ def make_team_vec_env(
             )
         return env
     if isinstance(env, str):
-        if vec_env_cls is None and _is_batched_task(env):
-            vec_env: VecEnv = TeamVecEnv(env, n_envs=n_envs, env_kwargs=env_kwargs)
+        penv = _batched_family(env, env_kwargs) if vec_env_cls is None else None
+        if penv is not None:
+            vec_env: VecEnv = TeamVecEnv(penv, n_envs=n_envs)
             if seed is not None:
                 vec_env.seed(seed)
             return vec_env

@@ -13,18 +13,19 @@ Ids: ``mattar/Spread-<N>-v0`` (N = 2..12, 15), ``mattar/Gather-<N>-v0`` (N = 2..
 
 from __future__ import annotations
 
-import importlib.util
 from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 from pettingzoo import ParallelEnv
 
-from sb3_mattar.envs.base import BatchedParallelEnv, BatchedTaskCore
+from sb3_mattar.common.batched import BatchedParallelEnv, BatchedTaskCore
+from sb3_mattar.common.team_env import TeamEnv
 from sb3_mattar.envs.grid import GATHER_SIZES, SPREAD_SIZES, GatherEnv, SpreadEnv
 from sb3_mattar.envs.mpe import MPESpreadEnv
 from sb3_mattar.envs.mpe_core import BatchedMPESpreadEnv, MPESpreadCore
 from sb3_mattar.envs.navigation import SOURCE_GOALS, UNSEEN_GOALS, NavigationEnv
+from sb3_mattar.envs.smax import make_unsupported_map, smax_tasks, unsupported_smax_ids
 
 NAMESPACE = "mattar"
 MPE_SIZES = tuple(range(2, 11))
@@ -43,6 +44,7 @@ TASKS[f"{NAMESPACE}/Navigation-v0"] = (NavigationEnv, {})
 for _n in MPE_SIZES:
     TASKS[f"{NAMESPACE}/MPESpread-{_n}-v0"] = (BatchedMPESpreadEnv, {"n_agents": _n})
     TASKS[f"{NAMESPACE}/MPE2Spread-{_n}-v0"] = (MPESpreadEnv, {"n_agents": _n})
+TASKS.update(smax_tasks())  # SMAX (sb3_mattar/envs/smax.py, the `smax` extra): JAX is imported only when a map is built
 
 
 def _task_entry(task: str) -> tuple[str, Callable[..., ParallelEnv], dict[str, Any]]:
@@ -76,8 +78,6 @@ def make_team_env(task: str, invalid_action: str = "raise", **kwargs: Any) -> gy
     :param invalid_action: TeamEnv's handling of actions outside the mask (``"raise"`` or ``"noop"``).
     :param kwargs: keyword arguments of the family class.
     """
-    from sb3_mattar.common.team_env import TeamEnv
-
     penv = make_parallel_env(task, **kwargs)
     env = TeamEnv(penv, task_id=getattr(penv, "task_id", task), invalid_action=invalid_action)
     if isinstance(penv, NavigationEnv):
@@ -94,6 +94,7 @@ def make_batched_core(task: str, n_envs: int, **kwargs: Any) -> BatchedTaskCore 
 
 
 def _register_all() -> None:
+    """Every task of :data:`TASKS` as a gymnasium id (and the MMM ids, which say why SMAX cannot make them)."""
     for task_id in TASKS:
         if task_id in gym.registry:  # importing twice (or reloading) must not fail
             continue
@@ -104,19 +105,12 @@ def _register_all() -> None:
             order_enforce=False,
             disable_env_checker=True,
         )
-
-
-def _register_smax() -> None:
-    # the SMAX family (sb3_mattar/envs/smax.py, the `smax` extra) registers its own ids; its module
-    # imports no JAX, so this stays cheap
-    if importlib.util.find_spec("sb3_mattar.envs.smax") is not None:
-        from sb3_mattar.envs.smax import register_smax_envs
-
-        register_smax_envs()
+    for env_id, map_name in unsupported_smax_ids().items():
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point=make_unsupported_map, kwargs={"map_name": map_name}, disable_env_checker=True)
 
 
 _register_all()
-_register_smax()
 
 __all__ = [
     "TASKS",

@@ -26,8 +26,8 @@ from typing import Any, ClassVar
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from sb3_mattar.common.batched import BatchedParallelEnv, BatchedTaskCore
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
-from sb3_mattar.envs.base import BatchedParallelEnv, BatchedTaskCore
 
 N_BASIC_ACTIONS = 5
 # row/col change of each action: no-op, north, south, west, east

@@ -25,7 +25,7 @@ from typing import Any, ClassVar
 import numpy as np
 from gymnasium import spaces
 
-from sb3_mattar.envs.base import BatchedParallelEnv, BatchedTaskCore
+from sb3_mattar.common.batched import BatchedParallelEnv, BatchedTaskCore
 from sb3_mattar.envs.mpe import mpe_spread_layout
 
 N_ACTIONS = 5

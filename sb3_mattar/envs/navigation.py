@@ -33,7 +33,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from sb3_mattar.envs.base import BatchedParallelEnv
+from sb3_mattar.common.batched import BatchedParallelEnv
 from sb3_mattar.envs.grid import GridCore
 
 GRID_SIZE = 15

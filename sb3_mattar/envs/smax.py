@@ -39,8 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_mattar.common.batched import BatchedParallelEnv, BatchedTaskCore
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
-from sb3_mattar.envs.base import BatchedParallelEnv, BatchedTaskCore
 
 # SMAX's unit types, in SMAX's index order; the one-hot in every token runs over all six.
 SMAX_UNIT_TYPES = ("marine", "marauder", "stalker", "zealot", "zergling", "hydralisk")
@@ -302,7 +302,7 @@ class SMAXCore(BatchedTaskCore):
     step resets a copy as soon as its episode ends; :meth:`obs`, :meth:`state` and
     :meth:`action_mask` still show the copy's final step until :meth:`reset` asks for the new
     episode, which then costs no JAX call (unless a seed is given). So the ``step`` then
-    ``reset(ended)`` protocol of :class:`~sb3_mattar.envs.base.BatchedTaskCore` (used by
+    ``reset(ended)`` protocol of :class:`~sb3_mattar.common.batched.BatchedTaskCore` (used by
     :class:`~sb3_mattar.common.vec_env.TeamVecEnv`) runs one JAX call per step.
 
     Nothing is compiled before the first :meth:`reset`, so a throwaway core (e.g. one that is only
@@ -498,30 +498,16 @@ def make_unsupported_map(map_name: str, **kwargs: Any) -> None:
     raise ValueError(f"SMAX cannot express map {map_name!r}")  # pragma: no cover - parse_map raised
 
 
-def register_smax_envs() -> None:
-    """Register ``mattar/SMAX-<map>-v0`` for every map of :data:`SMAX_MAPS` (imports no JAX).
+def smax_tasks() -> dict[str, tuple[type[SMAXParallelEnv], dict[str, Any]]]:
+    """The task table entries ``mattar/SMAX-<map>-v0`` of every map of :data:`SMAX_MAPS` (imports no JAX).
 
-    The maps join the task table of :mod:`sb3_mattar.envs`, so ``make_parallel_env``,
-    ``gym.make`` (a TeamEnv, truncated by the env itself: no gymnasium TimeLimit) and
-    ``make_team_vec_env`` (a :class:`~sb3_mattar.common.vec_env.TeamVecEnv` over the batched JAX
-    core) find them. The MMM ids are registered too, and raise why SMAX cannot express them.
+    :mod:`sb3_mattar.envs` adds them to its task table, so ``make_parallel_env``, ``gym.make``
+    (a TeamEnv, truncated by the env itself: no gymnasium TimeLimit) and ``make_team_vec_env`` (a
+    :class:`~sb3_mattar.common.vec_env.TeamVecEnv` over the batched JAX core) find them.
     """
-    import gymnasium as gym
+    return {smax_env_id(map_name): (SMAXParallelEnv, {"map_name": map_name}) for map_name in SMAX_MAPS}
 
-    from sb3_mattar import envs
 
-    for map_name in SMAX_MAPS:
-        env_id = smax_env_id(map_name)
-        envs.TASKS.setdefault(env_id, (SMAXParallelEnv, {"map_name": map_name}))
-        if env_id not in gym.registry:
-            gym.register(
-                env_id,
-                entry_point="sb3_mattar.envs:make_team_env",
-                kwargs={"task": env_id},
-                order_enforce=False,
-                disable_env_checker=True,
-            )
-    for map_name in SMAX_UNSUPPORTED_MAPS:
-        env_id = smax_env_id(map_name)
-        if env_id not in gym.registry:
-            gym.register(env_id, entry_point=make_unsupported_map, kwargs={"map_name": map_name}, disable_env_checker=True)
+def unsupported_smax_ids() -> dict[str, str]:
+    """Gymnasium id -> map name of the MMM maps: registered only so that making one says why it cannot be."""
+    return {smax_env_id(map_name): map_name for map_name in SMAX_UNSUPPORTED_MAPS}

@@ -50,10 +50,11 @@ from sb3_mattar.common.serialization import (
     write_tree,
 )
 from sb3_mattar.mattar.buffers import EpisodeBuffer
-from sb3_mattar.mattar.explainer import TransitionData
+from sb3_mattar.mattar.transitions import TransitionData
 
 if TYPE_CHECKING:
-    from sb3_mattar.mattar.mattar import MATTAR, TaskRunner
+    from sb3_mattar.mattar.mattar import MATTAR
+    from sb3_mattar.mattar.rollout import TaskRunner
 
 CHECKPOINT_FORMAT = "sb3_mattar-checkpoint"
 BUFFERS_FORMAT = "sb3_mattar-episode-buffers"
@@ -259,7 +260,7 @@ def save_checkpoint(model: MATTAR, path: str | pathlib.Path, extra: dict[str, An
         "ep_info_buffer": _episode_infos(model.ep_info_buffer),
         "ep_success_buffer": _episode_infos(model.ep_success_buffer),
         "rng": {"model": generator_state(model._rng), **global_rng_states()},
-        "source_data": {k: _transition_state(d) for k, d in model._source_data.items()},
+        "source_data": {k: _transition_state(d) for k, d in getattr(model, "_source_data", {}).items()},
         "extra": extra,
     }
     with atomic_path(path) as tmp:

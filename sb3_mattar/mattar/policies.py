@@ -32,9 +32,11 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
+from sb3_mattar.mattar.transitions import sample_masked_actions
 
 # a large negative number instead of -inf: keeps softmax and argmax free of NaN when nothing is available
-_MASKED = -1e9
+# the logit of a masked entry (an absent entity, an unavailable action): far below any real one
+MASKED_LOGIT = -1e9
 
 
 def _key(name: str) -> str:
@@ -183,7 +185,7 @@ class EntityAttention(nn.Module):
         ``emb [..., N, E]`` (``present [..., N]``); zero for absent tokens."""
         scores = qk @ emb.transpose(-1, -2)
         present = present.unsqueeze(-2)
-        return _softmax(scores.masked_fill(~present, _MASKED)) * present
+        return _softmax(scores.masked_fill(~present, MASKED_LOGIT)) * present
 
     def value_maps(self) -> tuple[th.Tensor, th.Tensor]:
         """``(W_v [H, d_v, E], b_v [H, d_v])``, the value map of each head."""
@@ -480,9 +482,11 @@ class PINPolicy(BasePolicy):
         )
         return data
 
-    def initial_state(self, n_envs: int, n_agents: int) -> np.ndarray:
-        """GRU state at episode start, ``[n_envs, n_agents, hidden_dim]`` (numpy, for ``predict``)."""
-        return np.zeros((n_envs, n_agents, self.agent_net.hidden_dim), dtype=np.float32)
+    def obs_to_tensors(self, obs: dict[str, np.ndarray], device: th.device | str) -> tuple[th.Tensor, th.Tensor]:
+        """A TeamEnv observation's ``obs`` (float32) and ``action_mask`` (bool) as tensors: :meth:`act`'s inputs."""
+        return th.as_tensor(obs["obs"], dtype=th.float32, device=device), th.as_tensor(
+            obs["action_mask"], device=device
+        ).bool()
 
     @th.no_grad()
     def act(
@@ -507,13 +511,11 @@ class PINPolicy(BasePolicy):
         :return: ``(actions [n_envs, n_agents] int64, next hidden)``
         """
         q, hidden = self.agent_net(obs.unsqueeze(1), layout, z, hidden)
-        q = q.squeeze(1).masked_fill(~avail, _MASKED)
+        q = q.squeeze(1).masked_fill(~avail, MASKED_LOGIT)
         actions = q.argmax(dim=-1).cpu().numpy()
         if epsilon > 0.0:
             assert rng is not None, "epsilon-greedy needs a random generator"
-            avail_np = avail.cpu().numpy()
-            # a uniform choice among available actions: argmax of uniform noise restricted to them
-            random_actions = np.where(avail_np, rng.random(avail_np.shape), -1.0).argmax(axis=-1)
+            random_actions = sample_masked_actions(avail.cpu().numpy(), rng)
             explore = rng.random(actions.shape) < epsilon
             actions = np.where(explore, random_actions, actions)
         return actions, hidden

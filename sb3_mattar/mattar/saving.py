@@ -49,9 +49,10 @@ from sb3_mattar.common.serialization import (
     space_to_plain,
     to_plain,
 )
+from sb3_mattar.mattar.task_registry import TaskInfo
 
 if TYPE_CHECKING:
-    from sb3_mattar.mattar.mattar import MATTAR
+    from sb3_mattar.mattar.multitask import MultiTaskValueDecomposition as MATTAR
 
 PLAIN_KEY = "mattar"
 # 1: the first release (task_registry and model_layout pickled); 2: plain data throughout
@@ -199,8 +200,6 @@ def _decode_twins(cls: type[MATTAR], twins: dict[str, Any], raw: dict[str, Any],
 
 
 def _decode_fields(raw: dict[str, Any], path: Any) -> dict[str, Any]:
-    from sb3_mattar.mattar.mattar import TaskInfo
-
     out: dict[str, Any] = {}
     for name in ENCODED_FIELDS + EPISODE_INFO_FIELDS + ("task_representations", "repr_loss"):
         if name in raw and _is_pickle(raw[name]):

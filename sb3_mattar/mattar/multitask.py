@@ -1,0 +1,500 @@
+"""Multi-task value decomposition: one population-invariant team policy trained on several tasks at once.
+
+The learner under :class:`~sb3_mattar.MATTAR` (docs/design.md): every training task has its own
+VecEnv, episode buffer and representation z (a :class:`~sb3_mattar.mattar.task_registry.TaskInfo`);
+tasks are visited round-robin, one rollout of ``n_envs`` episodes at a time
+(:mod:`~sb3_mattar.mattar.rollout`), each followed by double-Q TD updates
+(:mod:`~sb3_mattar.mattar.losses`). How z is *learned* is MATTAR's part; here z is given.
+"""
+
+from __future__ import annotations
+
+import io
+import pathlib
+from collections.abc import Sequence
+from typing import Any, TypeVar
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_mattar.common.layout import EntityLayout
+from sb3_mattar.common.tasks import get_layout, task_episode_limit, task_id_of
+from sb3_mattar.common.team_env import TaskContractError
+from sb3_mattar.common.utils import with_torch_threads
+from sb3_mattar.common.validation import NonFiniteError, check_finite_loss, check_int
+from sb3_mattar.mattar.base import TeamAlgorithm
+from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches
+from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buffers, save_checkpoint
+from sb3_mattar.mattar.hyperparameters import validate_learner
+from sb3_mattar.mattar.losses import masked_td_loss, td_targets
+from sb3_mattar.mattar.policies import MASKED_LOGIT, PINPolicy
+from sb3_mattar.mattar.rollout import TaskRunner, collect_rollout, group_by_layout, log_rollouts
+from sb3_mattar.mattar.task_registry import source_representation
+
+SelfLearner = TypeVar("SelfLearner", bound="MultiTaskValueDecomposition")
+
+
+class MultiTaskValueDecomposition(TeamAlgorithm):
+    """Value decomposition (QMIX with a population-invariant network, :class:`PINPolicy`) on several tasks.
+
+    Each source task is conditioned on its fixed representation z (the rows of one orthonormal
+    basis). One rollout collects ``n_envs`` episodes of one task, then ``gradient_steps`` updates
+    per collected episode follow. With ``update_schedule="per_task"`` (the authors' multi-task
+    loop) each is a double-Q TD update on ``batch_size`` episodes of the task just collected; with
+    ``"summed"`` every update sums the losses of a batch of every source (about one single-task
+    update's cost per source). Time limits are not terminal states: a truncated episode
+    bootstraps from its last observation, a terminated one does not.
+
+    Defaults follow pymarl's QMIX: gamma 0.99, batch 32 episodes, buffer 5000 episodes, lr 5e-4
+    (Adam, as EPyMARL; pymarl's RMSprop: ``policy_kwargs=dict(optimizer_class=th.optim.RMSprop)``),
+    grad-norm clip 10, target update every 200 episodes (over all tasks), epsilon 1.0 -> 0.05 over
+    50k steps, 8 parallel envs per task.
+
+    :param policy: ``"PINPolicy"`` or a policy class.
+    :param env: the source task(s): one env id / TeamEnv / PettingZoo ParallelEnv / VecEnv, or a list.
+    :param learning_rate: learning rate (constant or schedule of the remaining progress).
+    :param buffer_size: episodes kept per task.
+    :param batch_size: episodes sampled per task per update.
+    :param gamma: discount factor.
+    :param target_update_interval: episodes (over all tasks) between hard target network updates.
+    :param exploration_initial_eps: initial epsilon of epsilon-greedy.
+    :param exploration_final_eps: final epsilon.
+    :param exploration_steps: env steps of the linear epsilon decay: each task's own steps with
+        ``exploration_schedule="per_task"``, the steps of all tasks together with ``"global"``.
+    :param max_grad_norm: gradient norm clip.
+    :param gradient_steps: gradient steps per collected episode (may be fractional, e.g. 0.25).
+    :param update_schedule: ``"per_task"`` or ``"summed"`` (see above).
+    :param exploration_schedule: ``"per_task"`` (epsilon anneals over each task's own steps) or ``"global"``.
+    :param td_lambda: lambda of the TD(lambda) targets (0: 1-step double-Q targets as pymarl's QMIX).
+        The default 0.8 spreads a sparse success reward back along the episode in one update: on a
+        2-agent rendezvous task with a success-only reward (tests/test_learning.py) 1-step targets reach
+        0.03 greedy success after 40k steps, lambda 0.6 reaches 0.47, lambda 0.8 1.00 (seeds 0 and 1).
+    :param sources: more source tasks, trained on besides ``env`` (rl-zoo passes ``env`` itself and
+        the YAML lists the other sources here).
+    :param _init_setup_model: whether to build the networks at creation.
+
+    The other parameters (``n_envs``, ``task_rep``, ``use_task_rep``, ``task_rep_dim``, ``obs_dtype``,
+    ``vec_env_cls``, ``env_kwargs``, ``policy_kwargs``, ``stats_window_size``, ``tensorboard_log``,
+    ``verbose``, ``seed``, ``device``, ``n_threads``) are those of :class:`~sb3_mattar.mattar.base.TeamAlgorithm`.
+    """
+
+    def __init__(
+        self,
+        policy: str | type[PINPolicy],
+        env: GymEnv | str | Sequence[GymEnv | str] | None,
+        learning_rate: float | Schedule = 5e-4,
+        buffer_size: int = 5000,
+        batch_size: int = 32,
+        gamma: float = 0.99,
+        target_update_interval: int = 200,
+        exploration_initial_eps: float = 1.0,
+        exploration_final_eps: float = 0.05,
+        exploration_steps: int = 50_000,
+        max_grad_norm: float = 10.0,
+        gradient_steps: float = 1.0,
+        update_schedule: str = "per_task",
+        exploration_schedule: str = "per_task",
+        td_lambda: float = 0.8,
+        n_envs: int = 8,
+        task_rep: str = "learned",
+        use_task_rep: bool = True,
+        task_rep_dim: int = 32,
+        sources: Sequence[GymEnv | str] | None = None,
+        obs_dtype: str = "float32",
+        vec_env_cls: type[VecEnv] | None = None,
+        env_kwargs: dict[str, Any] | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        n_threads: int | None = 1,
+        _init_setup_model: bool = True,
+    ) -> None:
+        super().__init__(
+            policy,
+            learning_rate,
+            exploration_final_eps,
+            n_envs,
+            task_rep,
+            use_task_rep,
+            task_rep_dim,
+            obs_dtype,
+            vec_env_cls,
+            env_kwargs,
+            policy_kwargs,
+            stats_window_size,
+            tensorboard_log,
+            verbose,
+            seed,
+            device,
+            n_threads,
+        )
+        self.buffer_size = buffer_size
+        self.batch_size = batch_size
+        self.gamma = gamma
+        self.target_update_interval = target_update_interval
+        self.exploration_initial_eps = exploration_initial_eps
+        self.exploration_steps = exploration_steps
+        self.exploration_rate = exploration_initial_eps
+        self.max_grad_norm = max_grad_norm
+        self.gradient_steps = gradient_steps
+        self.update_schedule = update_schedule
+        self.exploration_schedule = exploration_schedule
+        self.td_lambda = float(td_lambda)
+        self._episodes_since_target_update = 0
+        self._gradient_step_debt = 0.0
+        self._rollout_index = 0
+        self._runners: dict[str, TaskRunner] = {}
+        # what save_checkpoint(extra=...) stored, after load_checkpoint
+        self.checkpoint_extra: dict[str, Any] | None = None
+        self._validate_hyperparameters()
+
+        if env is not None:
+            self._set_training_tasks([*(env if isinstance(env, (list, tuple)) else [env]), *(sources or [])])
+        elif _init_setup_model:
+            raise ValueError(f"{type(self).__name__} needs at least one source task (env=...)")
+        if _init_setup_model:
+            self._setup_model()
+
+    def _validate_hyperparameters(self) -> None:
+        """Check every hyperparameter (a ValueError names it, its range and the value); also on load."""
+        validate_learner(self)
+
+    # -- setup ---------------------------------------------------------------------------------
+    def _setup_model(self) -> None:
+        self._validate_hyperparameters()
+        if self.model_layout is None:
+            raise ValueError(f"{type(self).__name__} has no task: give it source tasks (env=...) before building it")
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        self._rng = np.random.default_rng(self.seed)
+        self.policy = self.policy_class(
+            self.observation_space,
+            self.action_space,
+            self.lr_schedule,
+            layout=self.model_layout,
+            task_rep_dim=self.task_rep_dim,
+            use_task_rep=self.use_task_rep,
+            **self.policy_kwargs,
+        ).to(self.device)
+
+    def set_random_seed(self, seed: int | None = None) -> None:
+        if seed is None:
+            return
+        super().set_random_seed(seed)
+        self._rng = np.random.default_rng(seed)
+        self._seed_task_envs(seed)
+
+    def _seed_task_envs(self, seed: int) -> None:
+        # task k's copies get seeds from seed + 1000 k: tasks never share an episode stream
+        for k, runner in enumerate(self._runners.values()):
+            runner.vec_env.seed(_task_seed(seed, k))
+
+    def _set_training_tasks(self, env: Any) -> None:
+        """Make ``env`` (one task or a list) the tasks trained on: register them, build VecEnvs and buffers.
+
+        A task id already registered keeps its z (a source, or a task adapted earlier: fine-tuning
+        with z fixed). A new id becomes a source with the next orthonormal z.
+        """
+        envs = list(env) if isinstance(env, (list, tuple)) else [env]
+        if not envs:
+            raise ValueError("need at least one source task, got an empty list")
+        source_representation(len(envs) - 1, self.task_rep_dim, self.z_seed)  # fails early when m is too small
+        runners: dict[str, TaskRunner] = {}
+        for k, task in enumerate(envs):
+            vec_env = self._make_vec_env(task, seed=None if self.seed is None else _task_seed(self.seed, k))
+            task_id = task_id_of(task, vec_env, default=f"task-{len(self.task_registry) + k}")
+            if task_id in runners:
+                raise ValueError(f"task {task_id!r} appears twice among the training tasks")
+            layout = get_layout(vec_env)
+            self._check_layout(layout, task_id)
+            info = self.task_registry.get(task_id) or self._new_source(task_id, layout)
+            info.layout, info.episode_limit = layout, task_episode_limit(vec_env)
+            self.task_registry[task_id] = info
+            buffer = EpisodeBuffer(
+                layout, info.episode_limit, self.buffer_size, vec_env.num_envs, np.dtype(self.obs_dtype), task_id=task_id
+            )
+            runners[task_id] = TaskRunner(info, vec_env, buffer, self._stats_window_size)
+            runners[task_id].source = task
+        self._runners = runners
+        first = next(iter(runners.values()))
+        self.env = first.vec_env
+        self.n_envs = first.vec_env.num_envs
+        if getattr(self, "observation_space", None) is None:
+            self.observation_space = first.vec_env.observation_space
+            self.action_space = first.vec_env.action_space
+        if self.current_task is None:
+            self.current_task = first.info.task_id
+        self._last_obs = None
+
+    # -- training tasks --------------------------------------------------------------------------
+
+    @property
+    def training_task_ids(self) -> list[str]:
+        """The tasks ``learn()`` collects from (those with a VecEnv and buffer now)."""
+        return list(self._runners)
+
+    def get_task_env(self, task_id: str) -> VecEnv:
+        return self._runner(task_id).vec_env
+
+    def get_task_buffer(self, task_id: str) -> EpisodeBuffer:
+        return self._runner(task_id).buffer
+
+    def _runner(self, task_id: str) -> TaskRunner:
+        if task_id not in self._runners:
+            raise KeyError(f"task {task_id!r} has no VecEnv/buffer in this model; training tasks: {self.training_task_ids}")
+        return self._runners[task_id]
+
+    # -- learning ------------------------------------------------------------------------------
+    def _epsilon(self, runner: TaskRunner) -> float:
+        """Epsilon of the linear decay, after this task's own steps (``"per_task"``) or all steps."""
+        steps = runner.n_steps if self.exploration_schedule == "per_task" else self.num_timesteps
+        frac = min(1.0, steps / max(1, self.exploration_steps))
+        return self.exploration_initial_eps + frac * (self.exploration_final_eps - self.exploration_initial_eps)
+
+    @with_torch_threads
+    def learn(
+        self: SelfLearner,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "MATTAR",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+        env: Any = None,
+    ) -> SelfLearner:
+        """Train the policy on the training tasks for ``total_timesteps`` env steps (over all tasks).
+
+        On a KeyboardInterrupt the running episodes are dropped, the model is left consistent (it
+        can be saved and trained further) and the interrupt is re-raised.
+
+        :param total_timesteps: env steps to collect (each vectorised step counts ``n_envs``).
+        :param callback: SB3 callback(s), called after every vectorised env step.
+        :param log_interval: log every ``log_interval`` rollouts (one rollout = ``n_envs`` episodes of one task).
+        :param tb_log_name: TensorBoard run name.
+        :param reset_num_timesteps: reset the step counter (and the envs).
+        :param progress_bar: show SB3's progress bar.
+        :param env: train on these tasks from now on (see :meth:`set_env`; e.g. fine-tuning an adapted
+            task with its z fixed).
+        """
+        check_int(total_timesteps, "total_timesteps", low=0, what="env steps to collect")
+        if env is not None:
+            self.set_env(env)
+        if not self._runners:
+            raise ValueError("no training task: pass env= to load(), or call set_env(), before learn()")
+        last_obs = self._last_obs
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        # SB3's _setup_learn resets the first env when it starts afresh: that reset is task 0's first observation
+        self._start_episodes(force=reset_num_timesteps, first_obs=None if self._last_obs is last_obs else self._last_obs)
+        callback.on_training_start(locals(), globals())
+        runners = list(self._runners.values())
+        try:
+            while self.num_timesteps < total_timesteps:
+                runner = runners[self._rollout_index % len(runners)]
+                rollout = collect_rollout(self, runner, callback)
+                if not rollout.continue_training:
+                    break
+                # counted once complete: at a rollout start every counter describes finished work (checkpoints)
+                self._rollout_index += 1
+                # SB3's remaining progress (1 -> 0) drives the learning-rate schedule; a rollout ends past
+                # total_timesteps (it finishes its episodes), so clamp: a negative rate would ascend
+                self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+                self._current_progress_remaining = max(0.0, self._current_progress_remaining)
+                self._after_episodes(rollout.n_episodes, runner)
+                if log_interval and self._rollout_index % log_interval == 0:
+                    self.dump_logs()
+        except (KeyboardInterrupt, NonFiniteError, TaskContractError):
+            # an interrupted step may have left an env half-stepped, a bad one was not stored: restart all running episodes
+            for runner in runners:
+                runner.last_obs = None
+            self._last_obs = None
+            callback.on_training_end()
+            raise
+        callback.on_training_end()
+        return self
+
+    def _start_episodes(self, force: bool, first_obs: dict[str, np.ndarray] | None = None) -> None:
+        """New episodes on every task that has none running (all of them with ``force``)."""
+        for k, runner in enumerate(self._runners.values()):
+            if force or runner.last_obs is None:
+                runner.start_episodes(self.policy, first_obs if k == 0 else None)
+        self._last_obs = next(iter(self._runners.values())).last_obs
+
+    def _after_episodes(self, n_episodes: int, runner: TaskRunner) -> None:
+        """Gradient steps owed for ``n_episodes`` new episodes of ``runner``'s task, then the target update schedule."""
+        # which buffers feed the updates: the task just collected, or every source
+        task_ids = [runner.info.task_id] if self.update_schedule == "per_task" else None
+        learners = [runner] if task_ids else list(self._runners.values())
+        # training starts once a buffer holds a batch; episodes before that owe no updates
+        if any(r.buffer.can_sample(self.batch_size) for r in learners):
+            self._gradient_step_debt += n_episodes * self.gradient_steps
+            n_steps = int(self._gradient_step_debt)
+            if n_steps > 0:
+                self._gradient_step_debt -= n_steps
+                self.train(n_steps, task_ids=task_ids)
+        self._episodes_since_target_update += n_episodes
+        if self._episodes_since_target_update >= self.target_update_interval:
+            self._episodes_since_target_update %= self.target_update_interval
+            self.policy.update_target()
+
+    def train(self, gradient_steps: int, batch_size: int | None = None, task_ids: Sequence[str] | None = None) -> None:
+        """``gradient_steps`` updates; each sums the TD losses of a batch from each of the tasks' buffers.
+
+        Tasks that share an entity layout (e.g. the eight Navigation goals) go through the networks
+        as one batch, each sample with its own task's z: the same loss, far fewer small ops.
+
+        :param gradient_steps: number of updates.
+        :param batch_size: episodes per task per update (default ``batch_size``).
+        :param task_ids: the tasks whose buffers feed every update (default: every training task).
+        """
+        check_int(gradient_steps, "gradient_steps", low=0, what="updates to run")
+        batch_size = self.batch_size if batch_size is None else check_int(batch_size, "batch_size", low=1)
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        chosen = self._runners.values() if task_ids is None else [self._runner(k) for k in task_ids]
+        groups = group_by_layout([r for r in chosen if r.buffer.can_sample(batch_size)])
+        z_groups = [self._group_z(group, batch_size) for group in groups]
+        params = self.policy.online_parameters()
+        losses, q_taken = [], []
+        for _ in range(gradient_steps):
+            loss = th.zeros((), device=self.device)
+            group_losses = []
+            for group, z in zip(groups, z_groups, strict=True):
+                batch = concat_batches([runner.buffer.sample(batch_size, self._rng) for runner in group])
+                group_loss, q_mean = self._td_loss(batch, group[0].info.layout, z, n_tasks=len(group))
+                loss = loss + group_loss
+                group_losses.append(group_loss)
+                q_taken.append(q_mean)
+            self.policy.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+            # before the step: a non-finite loss or gradient never reaches the parameters
+            self._check_update(loss, grad_norm, group_losses, groups)
+            self.policy.optimizer.step()
+            losses.append(loss.detach())
+        self._n_updates += gradient_steps
+        # one sync per train() call, not per update
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", th.stack(losses).mean().item())
+        self.logger.record("train/q_taken_mean", th.stack(q_taken).mean().item())
+
+    def _check_update(
+        self, loss: th.Tensor, grad_norm: th.Tensor, group_losses: list[th.Tensor], groups: list[list[TaskRunner]]
+    ) -> None:
+        """Raise if the TD loss or its gradient is NaN / infinite (one scalar sync per update)."""
+        if bool(th.isfinite(loss + grad_norm)):
+            return
+        self.policy.optimizer.zero_grad(set_to_none=True)
+        where = f"at update {self._n_updates + 1}"
+        if not th.isfinite(loss):
+            pairs = zip(group_losses, groups, strict=True)
+            bad = [r.info.task_id for part, group in pairs if not th.isfinite(part) for r in group]
+            check_finite_loss(float(loss), "TD loss", f"{where} (tasks {bad})")
+        tasks = [r.info.task_id for group in groups for r in group]
+        check_finite_loss(float(grad_norm), "gradient norm of the TD loss", f"{where} (tasks {tasks})")
+
+    def _group_z(self, group: list[TaskRunner], batch_size: int) -> th.Tensor | None:
+        """Per-sample z ``[len(group) * batch_size, m]`` for a batch that stacks the group's tasks in order."""
+        if not self.use_task_rep:
+            return None
+        zs = np.stack([self.task_z(runner.info.task_id) for runner in group]).astype(np.float32)
+        return th.as_tensor(np.repeat(zs, batch_size, axis=0), device=self.device)
+
+    def _td_loss(
+        self, batch: EpisodeBatch, layout: EntityLayout, z: th.Tensor | None, n_tasks: int = 1
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Masked double-Q TD loss of a batch of episodes (``n_tasks`` tasks of one layout, stacked in
+        equal parts), summed over the tasks, each task's loss averaged over its own filled steps; and
+        the mean chosen Q_tot."""
+        policy = self.policy
+        obs, state, avail = (x.to(self.device) for x in (batch.obs, batch.state, batch.avail))
+        actions, reward, terminated, filled = (x.to(self.device) for x in batch[3:])
+        q, _ = policy.agent_net(obs, layout, z)  # [B, T+1, n, A], online over the whole sequence
+        q_taken = q[:, :-1].gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        q_tot = policy.mixer(q_taken, state[:, :-1], layout, z)
+        with th.no_grad():
+            q_target, _ = policy.agent_net_target(obs, layout, z)
+            # double Q: the online network picks the next action among the available ones
+            next_actions = q[:, 1:].detach().masked_fill(~avail[:, 1:], MASKED_LOGIT).argmax(-1, keepdim=True)
+            q_next = q_target[:, 1:].gather(-1, next_actions).squeeze(-1)
+            target_tot = policy.mixer_target(q_next, state[:, 1:], layout, z)
+            targets = td_targets(reward, terminated, filled, target_tot, self.gamma, self.td_lambda)
+        loss = masked_td_loss(q_tot, targets, filled, n_tasks)
+        return loss, (q_tot.detach() * filled).sum() / filled.sum()
+
+    def dump_logs(self) -> None:
+        """Write the rollout statistics (overall and per task) and the time figures."""
+        log_rollouts(self, self._runners)
+
+    def set_env(self, env: Any, force_reset: bool = True) -> None:
+        """Train on ``env`` (one task or a list) from now on; registered task ids keep their z.
+
+        :param env: the task(s).
+        :param force_reset: kept for SB3's signature: new training tasks always start new episodes.
+        """
+        self._set_training_tasks(env)
+        if self.seed is not None:
+            self._seed_task_envs(self.seed)
+
+    # -- buffers and checkpoints (sb3_mattar.mattar.checkpoint holds the formats) -----------------
+    @property
+    def replay_buffer(self) -> dict[str, EpisodeBuffer] | None:
+        """Training task id -> its episode buffer (None without training tasks); SB3's
+        ``CheckpointCallback(save_replay_buffer=True)`` finds it and calls :meth:`save_replay_buffer`."""
+        return {task_id: runner.buffer for task_id, runner in self._runners.items()} or None
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """Save every training task's finished episodes: one zip of JSON metadata and ``.npy`` arrays (no
+        pickle), written atomically to a path (a temporary file in the same folder, then ``os.replace``)."""
+        save_buffers(self, path)
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """Load buffers saved by :meth:`save_replay_buffer` into the training tasks with the same ids.
+
+        Nothing is unpickled and the metadata is checked first (layout, episode limit, shapes, dtypes,
+        actions in range, finite values); a task id the model does not train on is skipped with a
+        warning. With a different ``buffer_size`` the most recent episodes that fit are kept.
+
+        :raise CheckpointError: (a ValueError) naming the task and field that does not fit.
+        """
+        load_buffers(self, path)
+
+    def save_checkpoint(self, path: str | pathlib.Path, extra: dict[str, Any] | None = None) -> pathlib.Path:
+        """Save a checkpoint that :meth:`load_checkpoint` resumes exactly: the model (as :meth:`save`), every
+        training task's buffer and running episodes, the counters, episode statistics and random states.
+
+        Written to a temporary name and moved into place atomically. Saved between rollouts (as
+        :class:`~sb3_mattar.mattar.checkpoint.MATTARCheckpointCallback` does), resuming repeats the
+        uninterrupted run step for step on our batched task families; envs that cannot save their
+        state (DummyVecEnv of PettingZoo envs, SMAX) start new episodes.
+
+        :param path: the file (``.zip`` added when it has no suffix).
+        :param extra: JSON-able data of the caller's, given back as ``model.checkpoint_extra`` on loading.
+        :return: the path written.
+        """
+        return save_checkpoint(self, path, extra)
+
+    @classmethod
+    def load_checkpoint(
+        cls: type[SelfLearner], path: str | pathlib.Path, env: Any = None, device: th.device | str = "auto", **kwargs: Any
+    ) -> SelfLearner:
+        """Load a :meth:`save_checkpoint` file ready to go on training: continue a run of ``total`` steps
+        with ``model.learn(total - model.num_timesteps, reset_num_timesteps=False)``.
+
+        :param path: the checkpoint file.
+        :param env: the training tasks, in the checkpoint's order or any order (default: rebuilt from
+            their ids, which works for ``mattar/`` and other registered gymnasium ids).
+        :param device: torch device.
+        :param kwargs: passed on to :meth:`load`.
+        """
+        return load_checkpoint(cls, path, env=env, device=device, **kwargs)
+
+
+def _task_seed(seed: int, k: int) -> int:
+    return seed + 1000 * k
