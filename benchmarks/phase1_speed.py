@@ -31,7 +31,7 @@ def main() -> None:
     parser.add_argument("--unseen", nargs="+", type=int, default=[5], help="Spread sizes to adapt to (the first is timed)")
     parser.add_argument("--repr-steps", type=int, default=50_000)
     parser.add_argument("--repr-updates", type=int, default=2000)
-    parser.add_argument("--patience", type=int, default=0, help="repr_patience; 0: no early stop (the default)")
+    parser.add_argument("--patience", type=int, default=0, help="phase1_kwargs['patience']; 0: no early stop (the default)")
     parser.add_argument("--adapt-steps", type=int, default=50_000)
     parser.add_argument("--threads", type=int, default=1, help="MATTAR's n_threads")
     parser.add_argument("--seed", type=int, default=0)
@@ -45,9 +45,7 @@ def main() -> None:
     model = MATTAR(
         "PINPolicy",
         sources,
-        repr_steps=args.repr_steps,
-        repr_updates=args.repr_updates,
-        repr_patience=args.patience or None,
+        phase1_kwargs={"steps": args.repr_steps, "updates": args.repr_updates, "patience": args.patience or None},
         n_threads=args.threads,
         seed=args.seed,
         verbose=1,

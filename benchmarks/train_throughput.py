@@ -56,8 +56,7 @@ def measure(task: str, threads: int, steps: int, n_envs: int, n_updates: int, se
         batch_size=32,
         gradient_steps=1.0,
         seed=seed,
-        repr_steps=1000,
-        repr_updates=20,
+        phase1_kwargs={"steps": 1000, "updates": 20},
         n_threads=threads,
     )
     # warm up: fill the buffer past one batch (training starts at 32 episodes), then time

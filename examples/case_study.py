@@ -50,7 +50,7 @@ TRAIN_KWARGS = {
     "target_update_interval": 100,
     "buffer_size": 2000,
     # 0.01 keeps mu graded between the two nearest goals; 0.1 (the default) drives it to one source
-    "lambda_h": 0.01,
+    "transfer_kwargs": {"lambda_h": 0.01},
 }
 
 
@@ -72,7 +72,8 @@ def rollout(model: MATTAR, task_id: str, goal: tuple[int, int], seed: int = 0) -
 
 
 def train(method: str, profile: dict, seed: int, verbose: int, threads: int = 1, progress: bool = False) -> MATTAR:
-    kwargs = dict(TRAIN_KWARGS, repr_steps=profile["repr_steps"], repr_updates=profile["repr_updates"], n_threads=threads)
+    phase1 = {"steps": profile["repr_steps"], "updates": profile["repr_updates"]}
+    kwargs = dict(TRAIN_KWARGS, phase1_kwargs=phase1, n_threads=threads)
     if method == "w/o task rep.":
         kwargs["use_task_rep"] = False
     elif method == "0 task rep.":

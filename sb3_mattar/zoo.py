@@ -38,15 +38,15 @@ Every argument below this note is rl-zoo's own; MATTAR adds:
                 (copies of each source) are rl-zoo's, every other key is a MATTAR constructor
                 argument: sources, learning_rate, batch_size (episodes per source per update),
                 buffer_size (episodes per source), target_update_interval, exploration_steps,
-                task_rep_dim, repr_steps, repr_updates, repr_patience, lambda_h, lambda_loc,
+                task_rep_dim, phase1_kwargs (steps, updates, patience...), transfer_kwargs (lambda_h, lambda_loc...),
                 task_rep ("zero": the "0 task rep." ablation), use_task_rep (false: "w/o task rep."),
                 n_threads (torch threads inside MATTAR's work, default 1; rl-zoo's --num-threads
                 sets torch's for the rest). -params key:value overrides any of them.
-  phase 1       before the first policy step, MATTAR collects repr_steps random-policy steps per
-                source (default 50000) and trains its representation explainer for repr_updates
-                updates (default 2000; repr_patience:3 stops once the held-out loss stops improving).
+  phase 1       before the first policy step, MATTAR collects phase1_kwargs' steps random-policy
+                steps per source (default 50000) and trains its representation explainer for its
+                updates (default 2000; patience 3 stops once the held-out loss stops improving).
                 This budget is its own: -n / n_timesteps counts the policy's steps only.
-                With -params repr_steps:5000 repr_updates:300 phase 1 takes about a minute.
+                With -params phase1_kwargs:"dict(steps=5000, updates=300)" phase 1 takes about a minute.
   after training  python -m sb3_mattar.zoo adapt --model logs/mattar/<run>/<env>.zip --env <unseen id>
                 infers the unseen task's representation, evaluates zero-shot and saves the adapted model.
 
@@ -68,7 +68,7 @@ def sample_mattar_params(trial: Any, n_actions: int, n_envs: int, additional_arg
         "exploration_steps": trial.suggest_categorical("exploration_steps", [5_000, 20_000, 50_000, 100_000]),
         "target_update_interval": trial.suggest_categorical("target_update_interval", [50, 100, 200, 400]),
         "task_rep_dim": trial.suggest_categorical("task_rep_dim", [8, 16, 32, 64]),
-        "lambda_h": trial.suggest_float("lambda_h", 1e-3, 1.0, log=True),
+        "transfer_kwargs": {"lambda_h": trial.suggest_float("lambda_h", 1e-3, 1.0, log=True)},
     }
 
 

@@ -7,6 +7,5 @@ FAST = {
     "buffer_size": 50,
     "target_update_interval": 10,
     "seed": 0,
-    "repr_steps": 200,
-    "repr_updates": 5,
+    "phase1_kwargs": {"steps": 200, "updates": 5},
 }

@@ -21,7 +21,7 @@ from tests._settings import FAST
 
 TASKS = ["mattar/Spread-2-v0", "mattar/Spread-3-v0"]
 # phase 1 kept tiny; two tasks so that the paused task's envs sit mid-episode at a checkpoint
-SETTINGS = {**FAST, "repr_steps": 100, "repr_updates": 3, "exploration_steps": 600}
+SETTINGS = {**FAST, "phase1_kwargs": {"steps": 100, "updates": 3}, "exploration_steps": 600}
 
 
 def new_model(**kwargs) -> MATTAR:

@@ -19,8 +19,7 @@ def run(seed: int, env, task_id: str = "mattar/Spread-2-v0") -> tuple[MATTAR, li
         buffer_size=50,
         target_update_interval=10,
         seed=seed,
-        repr_steps=200,
-        repr_updates=5,
+        phase1_kwargs={"steps": 200, "updates": 5},
     )
     logger, writer = recording_logger()
     model.set_logger(logger)

@@ -12,7 +12,14 @@ from sb3_mattar.mattar.buffers import concat_batches
 def test_stacked_loss_equals_sum_of_task_losses():
     sources = ["mattar/Navigation-0-v0", "mattar/Navigation-3-v0", "mattar/Navigation-5-v0"]
     model = MATTAR(
-        "PINPolicy", sources, n_envs=4, batch_size=4, buffer_size=40, use_task_rep=True, repr_steps=200, repr_updates=2, seed=0
+        "PINPolicy",
+        sources,
+        n_envs=4,
+        batch_size=4,
+        buffer_size=40,
+        use_task_rep=True,
+        phase1_kwargs={"steps": 200, "updates": 2},
+        seed=0,
     )
     # fill the buffers with epsilon-greedy episodes, without updates
     model.gradient_steps = 0.0

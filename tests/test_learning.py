@@ -16,8 +16,7 @@ def test_spread_2_learns():
         learning_rate=1e-3,
         exploration_steps=8000,
         target_update_interval=100,
-        repr_steps=2000,
-        repr_updates=50,
+        phase1_kwargs={"steps": 2000, "updates": 50},
         seed=0,
     )
     untrained = model.evaluate("mattar/Spread-2-v0", n_episodes=64, seed=7)

@@ -12,7 +12,7 @@ from sb3_mattar.common.vec_env import EnvCopyError, copy_env, make_team_vec_env
 from tests._user_env import Rendezvous, Uncopyable
 
 # a tiny phase 1 and policy phase; everything about envs (n_envs=8 included) stays at the defaults
-SMALL = {"repr_steps": 200, "repr_updates": 5, "batch_size": 4, "buffer_size": 40, "seed": 0}
+SMALL = {"phase1_kwargs": {"steps": 200, "updates": 5}, "batch_size": 4, "buffer_size": 40, "seed": 0}
 
 
 def test_team_env_instance_at_the_defaults_gets_copies_and_learns(capsys):

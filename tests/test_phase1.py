@@ -12,16 +12,16 @@ from stable_baselines3.common.logger import configure
 
 from sb3_mattar import MATTAR
 from sb3_mattar.common.utils import torch_threads
-from sb3_mattar.mattar import representation
+from sb3_mattar.mattar import evaluation, phase1
 
 SOURCES = ["mattar/Spread-2-v0", "mattar/Spread-3-v0"]
-SMALL = {"n_envs": 2, "batch_size": 4, "buffer_size": 40, "repr_steps": 300, "repr_updates": 12, "seed": 0}
+SMALL = {"n_envs": 2, "batch_size": 4, "buffer_size": 40, "phase1_kwargs": {"steps": 300, "updates": 12}, "seed": 0}
 
 
 @pytest.fixture
 def eval_every_5(monkeypatch):
     # phase 1 measures its held-out loss every 100 updates; every 5 keeps these tests short
-    monkeypatch.setattr(representation, "REPR_EVAL_INTERVAL", 5)
+    monkeypatch.setattr(phase1, "EVAL_INTERVAL", 5)
 
 
 class ThreadsSeen(BaseCallback):
@@ -41,14 +41,14 @@ def two_threads():
         yield
 
 
-def test_library_work_uses_n_threads_and_restores_the_callers(two_threads):
-    model = MATTAR("PINPolicy", SOURCES, **{**SMALL, "repr_updates": 2})
+def test_library_work_uses_n_threads_and_restores_the_callers(two_threads, monkeypatch):
+    model = MATTAR("PINPolicy", SOURCES, **{**SMALL, "phase1_kwargs": {"steps": 300, "updates": 2}})
     callback = ThreadsSeen()
     model.learn(100, callback=callback)
     assert callback.seen == {1} and th.get_num_threads() == 2
     seen = []
-    original = model._run_episodes
-    model._run_episodes = lambda *args: seen.append(th.get_num_threads()) or original(*args)
+    original = evaluation.run_episodes
+    monkeypatch.setattr(evaluation, "run_episodes", lambda *args: seen.append(th.get_num_threads()) or original(*args))
     model.evaluate(SOURCES[0], n_episodes=2)
     assert seen == [1] and th.get_num_threads() == 2
     model.adapt("mattar/Spread-4-v0", steps=100, n_updates=2)
@@ -103,17 +103,19 @@ def test_phase_one_logs_to_a_custom_logger_and_records_its_history(tmp_path, eva
 
 def test_phase_one_stops_early_once_the_validation_loss_converges(capsys, eval_every_5):
     # a held-out loss that does not fall by 1% within 5 updates (patience 1) stops phase 1 long before 2000
-    model = MATTAR("PINPolicy", SOURCES, verbose=1, repr_patience=1, **{**SMALL, "repr_updates": 2000})
+    model = MATTAR(
+        "PINPolicy", SOURCES, verbose=1, **{**SMALL, "phase1_kwargs": {"steps": 300, "updates": 2000, "patience": 1}}
+    )
     model.learn(50)
     out = capsys.readouterr().out
     assert model.repr_history["updates"] < 2000 and model.repr_history["stopped_early"]
     assert "validation loss converged" in out and f"stopped after {model.repr_history['updates']} of 2000 updates" in out
-    with pytest.raises(ValueError, match="repr_patience must be an int >= 1 \\(or None"):
-        MATTAR("PINPolicy", SOURCES, repr_patience=0)
+    with pytest.raises(ValueError, match="phase1_kwargs\\['patience'\\] must be an int >= 1 \\(or None"):
+        MATTAR("PINPolicy", SOURCES, phase1_kwargs={"patience": 0})
 
 
 def test_verbose_says_phase_one_has_its_own_budget_and_how_long_it_takes(capsys):
-    model = MATTAR("PINPolicy", SOURCES, verbose=1, **{**SMALL, "repr_updates": 30})
+    model = MATTAR("PINPolicy", SOURCES, verbose=1, **{**SMALL, "phase1_kwargs": {"steps": 300, "updates": 30}})
     model.learn(64, progress_bar=True)
     out = capsys.readouterr().out
     assert "2 source tasks x 300 random-policy steps" in out

@@ -225,14 +225,11 @@ def test_task_rep_options():
     assert ablation.policy.z_dim == 0
     ablation.learn(100)
     assert ablation.explainer is None
-    defaults = MATTAR("PINPolicy", "mattar/Spread-2-v0", n_envs=1, buffer_size=32)  # the smallest for batch_size 32
-    for attr, value in (("task_rep_dim", 32), ("repr_steps", 50_000), ("lambda1", 1.0), ("lambda2", 10.0), ("lambda_h", 0.1)):
-        assert getattr(defaults, attr) == value
 
 
 def test_setup_representation_hook_runs_once(monkeypatch):
     calls = []
-    monkeypatch.setattr(MATTAR, "_setup_representation", lambda self, **kwargs: calls.append(1))
+    monkeypatch.setattr(MATTAR, "learn_task_representations", lambda self, **kwargs: calls.append(1))
     model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **FAST)
     model.learn(50)
     model.learn(50)

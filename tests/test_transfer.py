@@ -15,10 +15,8 @@ SMALL = {
     "batch_size": 4,
     "buffer_size": 40,
     "target_update_interval": 20,
-    "repr_steps": 3000,
-    "repr_updates": 300,
-    "repr_batch_size": 128,
-    "adapt_updates": 150,
+    "phase1_kwargs": {"steps": 3000, "updates": 300, "batch_size": 128},
+    "transfer_kwargs": {"updates": 150},
     "seed": 0,
 }
 
@@ -47,7 +45,7 @@ def test_adapt_registers_the_task(trained):
     zs = np.stack([trained.get_task(s).z for s in SOURCES])
     np.testing.assert_allclose(rep.z, np.array([rep.weights[s] for s in SOURCES]) @ zs, atol=1e-5)
     assert set(rep.source_errors) == set(SOURCES)
-    assert len(rep.loss_curve) == SMALL["adapt_updates"]
+    assert len(rep.loss_curve) == SMALL["transfer_kwargs"]["updates"]
     info = trained.get_task("mattar/Navigation-unseen-0-v0")
     assert not info.is_source
     np.testing.assert_array_equal(trained.task_z("mattar/Navigation-unseen-0-v0"), rep.z)
@@ -84,16 +82,21 @@ def test_lambda_loc_reaches_the_inference(trained):
 
     data = collect_random_transitions(make_team_vec_env("mattar/Navigation-unseen-1-v0", n_envs=4), 800, seed=1)
     zs = {s: trained.get_task(s).z for s in SOURCES}
-    kwargs = {"n_updates": 20, "lr": trained.adapt_learning_rate, "lambda_h": trained.lambda_h, "seed": 0}
-    assert trained.lambda_loc == 1.0
+    kwargs = {
+        "n_updates": 20,
+        "lr": trained.transfer_kwargs["learning_rate"],
+        "lambda_h": trained.transfer_kwargs["lambda_h"],
+        "seed": 0,
+    }
+    assert trained.transfer_kwargs["lambda_loc"] == 1.0
     try:
         for lambda_loc in (1.0, 0.0):
-            trained.lambda_loc = lambda_loc
+            trained.transfer_kwargs["lambda_loc"] = lambda_loc
             rep = trained.infer_task_representation(data, n_updates=20, seed=0)
             expected = infer_task_representation(trained.explainer, data, zs, lambda_loc=lambda_loc, **kwargs)
             assert rep.loss_curve == pytest.approx(expected.loss_curve, rel=1e-6), lambda_loc
     finally:
-        trained.lambda_loc = 1.0
+        trained.transfer_kwargs["lambda_loc"] = 1.0
 
 
 def test_save_load_keeps_adapted_tasks_exactly(trained, tmp_path):
@@ -167,7 +170,7 @@ def test_adapt_to_other_widths_is_a_clear_error(trained):
 
 
 def test_zero_task_rep_feeds_zero_to_adapted_tasks():
-    model = MATTAR("PINPolicy", SOURCES, task_rep="zero", **{**SMALL, "repr_steps": 500, "repr_updates": 5})
+    model = MATTAR("PINPolicy", SOURCES, task_rep="zero", **{**SMALL, "phase1_kwargs": {"steps": 500, "updates": 5}})
     model.learn(100)
     rep = model.adapt("mattar/Navigation-unseen-0-v0", steps=300, n_updates=5)
     assert np.abs(rep.z).sum() > 0
@@ -179,6 +182,6 @@ def test_without_task_rep_any_task_evaluates_unregistered():
     model.learn(100)
     result = model.evaluate("mattar/Navigation-unseen-2-v0", n_episodes=2)
     assert result["n_episodes"] == 2 and "mattar/Navigation-unseen-2-v0" not in model.task_ids
-    with_rep = MATTAR("PINPolicy", SOURCES, **{**SMALL, "repr_steps": 200, "repr_updates": 2})
+    with_rep = MATTAR("PINPolicy", SOURCES, **{**SMALL, "phase1_kwargs": {"steps": 200, "updates": 2}})
     with pytest.raises(KeyError, match="unknown task"):
         with_rep.evaluate("mattar/Navigation-unseen-2-v0", n_episodes=2)

@@ -20,8 +20,10 @@ mattar/Spread-4-v0:
   target_update_interval: 200
   exploration_steps: 50000
   task_rep_dim: 32
-  repr_steps: 50000
-  lambda_h: 0.1
+  phase1_kwargs:
+    steps: 50000
+  transfer_kwargs:
+    lambda_h: 0.1
 
 mattar/Gather-4-v0:
   policy: PINPolicy
@@ -38,8 +40,10 @@ mattar/Gather-4-v0:
   target_update_interval: 200
   exploration_steps: 50000
   task_rep_dim: 32
-  repr_steps: 50000
-  lambda_h: 0.1
+  phase1_kwargs:
+    steps: 50000
+  transfer_kwargs:
+    lambda_h: 0.1
 
 mattar/Navigation-0-v0:
   policy: PINPolicy
@@ -60,8 +64,10 @@ mattar/Navigation-0-v0:
   target_update_interval: 200
   exploration_steps: 50000
   task_rep_dim: 32
-  repr_steps: 50000
-  lambda_h: 0.1
+  phase1_kwargs:
+    steps: 50000
+  transfer_kwargs:
+    lambda_h: 0.1
 
 mattar/MPESpread-3-v0:
   policy: PINPolicy
@@ -77,8 +83,10 @@ mattar/MPESpread-3-v0:
   target_update_interval: 200
   exploration_steps: 50000
   task_rep_dim: 32
-  repr_steps: 50000
-  lambda_h: 0.1
+  phase1_kwargs:
+    steps: 50000
+  transfer_kwargs:
+    lambda_h: 0.1
 
 # Any other mattar/ id: trained alone (no extra sources).
 default:

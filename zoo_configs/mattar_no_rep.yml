@@ -21,8 +21,10 @@ mattar/Spread-4-v0:
   target_update_interval: 200
   exploration_steps: 50000
   task_rep_dim: 32
-  repr_steps: 50000
-  lambda_h: 0.1
+  phase1_kwargs:
+    steps: 50000
+  transfer_kwargs:
+    lambda_h: 0.1
   use_task_rep: False
 
 mattar/Gather-4-v0:
@@ -40,8 +42,10 @@ mattar/Gather-4-v0:
   target_update_interval: 200
   exploration_steps: 50000
   task_rep_dim: 32
-  repr_steps: 50000
-  lambda_h: 0.1
+  phase1_kwargs:
+    steps: 50000
+  transfer_kwargs:
+    lambda_h: 0.1
   use_task_rep: False
 
 mattar/Navigation-0-v0:
@@ -63,8 +67,10 @@ mattar/Navigation-0-v0:
   target_update_interval: 200
   exploration_steps: 50000
   task_rep_dim: 32
-  repr_steps: 50000
-  lambda_h: 0.1
+  phase1_kwargs:
+    steps: 50000
+  transfer_kwargs:
+    lambda_h: 0.1
   use_task_rep: False
 
 mattar/MPESpread-3-v0:
@@ -81,8 +87,10 @@ mattar/MPESpread-3-v0:
   target_update_interval: 200
   exploration_steps: 50000
   task_rep_dim: 32
-  repr_steps: 50000
-  lambda_h: 0.1
+  phase1_kwargs:
+    steps: 50000
+  transfer_kwargs:
+    lambda_h: 0.1
   use_task_rep: False
 
 # Any other mattar/ id: trained alone (no extra sources).

@@ -168,10 +168,8 @@ PROFILES: dict[str, Profile] = {
                 "batch_size": 8,
                 "buffer_size": 200,
                 "exploration_steps": 1_000,
-                "repr_steps": 500,
-                "repr_updates": 50,
-                "repr_batch_size": 64,
-                "adapt_updates": 30,
+                "phase1_kwargs": {"steps": 500, "updates": 50, "batch_size": 64},
+                "transfer_kwargs": {"updates": 30},
                 "target_update_interval": 20,
             },
             note="tiny: a smoke test (CI); its figures mean nothing.",
@@ -191,9 +189,7 @@ PROFILES: dict[str, Profile] = {
             model_kwargs={
                 "batch_size": 8,
                 "exploration_steps": 20_000,
-                "repr_steps": 5_000,
-                "repr_updates": 300,
-                "repr_batch_size": 64,
+                "phase1_kwargs": {"steps": 5_000, "updates": 300, "batch_size": 64},
             },
             note=(
                 "quick: 2 seeds, 100k training steps, 5k adaptation steps, batches of 8 episodes per task, "

@@ -267,7 +267,7 @@ def finetune_run(spec: RunSpec, folder: str) -> dict[str, Any]:
         # The sources only give the model its architecture and registry; nothing is trained on them.
         model = new_model(spec.sources, METHODS["mattar"], plain)
         register_z(model, target, task_z)
-        model.representation_ready = True  # z is given: no phase 1 (explainer) for this policy
+        model.skip_phase1()  # z is given: no explainer for this policy
     else:
         raise ValueError(f"unknown fine-tuning variant {spec.method!r}: expected finetune, scratch_no_rep or scratch_rep")
     timing["setup"] = time.perf_counter() - start

@@ -149,7 +149,9 @@ class TeamAlgorithm(BaseAlgorithm):
         self, task_id: str, z: np.ndarray, layout: EntityLayout | None = None, episode_limit: int | None = None
     ) -> TaskInfo:
         """Register (or update) a non-source task with its representation z (used by ``adapt``)."""
-        z = evaluation.checked_z(np.asarray(z, dtype=np.float32).reshape(-1), self.task_rep_dim)
+        z = np.asarray(z, dtype=np.float32).reshape(-1)
+        if z.shape != (self.task_rep_dim,):
+            raise ValueError(f"z must have shape ({self.task_rep_dim},) (task_rep_dim), got {z.shape}")
         check_finite_array(z, f"z of task {task_id!r}")
         old = self.task_registry.get(task_id)
         if old is not None and old.is_source:

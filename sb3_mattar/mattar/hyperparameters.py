@@ -111,7 +111,9 @@ def grouped_settings(
             DeprecationWarning,
             stacklevel=3,
         )
-        groups[group].setdefault(field, value)
+        if field in groups[group]:
+            raise ValueError(f"{name}= and {group}[{field!r}] were both given: pass only {group}")
+        groups[group][field] = value
     return full_group("phase1_kwargs", groups["phase1_kwargs"]), full_group("transfer_kwargs", groups["transfer_kwargs"])
 
 

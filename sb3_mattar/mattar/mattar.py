@@ -108,6 +108,7 @@ class MATTAR(MultiTaskValueDecomposition):
         if not self._custom_logger:
             self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
         self.learn_task_representations(progress_bar=progress_bar, total_timesteps=total_timesteps)
+        self.representation_ready = True  # also when phase 1 found no source to learn from
         custom, self._custom_logger = self._custom_logger, True  # SB3 would open a second run
         try:
             return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
@@ -145,6 +146,12 @@ class MATTAR(MultiTaskValueDecomposition):
                 runner.last_obs = None
             self._last_obs = None
         self.representation_ready = True
+
+    def skip_phase1(self) -> None:
+        """Train the policy without phase 1: for z given by hand (``register_task``), e.g. a policy learnt
+        from scratch with a z another model inferred. Transfer then has no trained explainer to use."""
+        self.representation_ready = True
+        self.repr_history = {"skipped": True}
 
     def _phase1_source(self, runner: Any) -> Phase1Source:
         # a task given by id gets a fresh copy for its held-out steps; an instance gives its own VecEnv
@@ -232,6 +239,8 @@ class MATTAR(MultiTaskValueDecomposition):
             )
         if not self.representation_ready:
             raise ValueError("the explainer is not trained yet: call learn() on the source tasks before adapt()")
+        if self.repr_history.get("skipped"):
+            raise ValueError("this model skipped phase 1 (skip_phase1): its explainer is untrained, so it cannot transfer")
         if isinstance(env_or_data, TransitionData):
             self._check_layout(env_or_data.layout, env_or_data.task_id or "the data")
             return env_or_data, None

@@ -395,9 +395,9 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         if not th.isfinite(loss):
             pairs = zip(group_losses, groups, strict=True)
             bad = [r.info.task_id for part, group in pairs if not th.isfinite(part) for r in group]
-            check_finite_loss(float(loss), "TD loss", f"{where} (tasks {bad})")
+            check_finite_loss(float(loss.detach()), "TD loss", f"{where} (tasks {bad})")
         tasks = [r.info.task_id for group in groups for r in group]
-        check_finite_loss(float(grad_norm), "gradient norm of the TD loss", f"{where} (tasks {tasks})")
+        check_finite_loss(float(grad_norm.detach()), "gradient norm of the TD loss", f"{where} (tasks {tasks})")
 
     def _group_z(self, group: list[TaskRunner], batch_size: int) -> th.Tensor | None:
         """Per-sample z ``[len(group) * batch_size, m]`` for a batch that stacks the group's tasks in order."""
