@@ -94,43 +94,15 @@ def load_checkpoint(folder: str, sources: list[str]) -> tuple[Any, dict[str, Any
 
 # -- one run -----------------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    """One run (or its continuation from ``runs/learning_speed/<name>/``): phase 1, then training with
+    an evaluation every ``eval_every`` steps; the JSON result is written at the end."""
     import torch as th
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    from sb3_mattar import MATTAR
 
     th.set_num_threads(args.threads)
     sources = FAMILIES[args.family]
     name = run_name(args)
     folder = os.path.join(args.runs, name)
-    result_path = os.path.join(args.out, f"{name}.json")
-    overrides = dict(kv.split("=", 1) for kv in args.set)
-    overrides = {k: _parse_value(v) for k, v in overrides.items()}
-    spec = {
-        "family": args.family,
-        "method": args.method,
-        "seed": args.seed,
-        "steps": args.steps,
-        "eval_every": args.eval_every,
-        "eval_episodes": args.eval_episodes,
-        "max_wall_s": args.max_wall_s,
-        "overrides": overrides,
-        "threads": args.threads,
-    }
-    loaded = load_checkpoint(folder, sources)
-    if loaded is None:
-        model = MATTAR(
-            "PINPolicy", sources, seed=args.seed, verbose=0, n_threads=args.threads, **METHODS[args.method], **overrides
-        )
-        state = {"spec": spec, "curve": [], "train_wall_s": 0.0, "phase1_wall_s": None, "resumes": 0, "commits": []}
-    else:
-        model, state = loaded
-        if state["spec"] != spec:
-            raise SystemExit(f"{folder} holds a checkpoint of another spec:\n{state['spec']}\nvs\n{spec}")
-        state["resumes"] += 1
-        state.setdefault("commits", [])
-        print(f"resumed {name} at {model.num_timesteps} steps ({state['train_wall_s']:.0f} s of training)", flush=True)
-
+    model, state = _start_or_resume(args, sources, folder, name)
     # the code each session of the run used (a resumed run may pick up newer code)
     state["commits"].append(args.commit or _commit(REPO))
     if model.use_task_rep and not model.representation_ready:
@@ -141,14 +113,76 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         save_checkpoint(model, folder, state)
 
     def evaluate() -> dict[str, float]:
-        return {
-            t.split("-")[1]: model.evaluate(t, n_episodes=args.eval_episodes, seed=100_000 + args.seed)["success_rate"]
-            for t in sources
-        }
+        seed = 100_000 + args.seed
+        return {t.split("-")[1]: model.evaluate(t, n_episodes=args.eval_episodes, seed=seed)["success_rate"] for t in sources}
+
+    curve = _curve_callback(model, state, args, evaluate, folder)
+    remaining = args.steps - model.num_timesteps
+    if remaining > 0 and curve.wall() < args.max_wall_s:
+        model.learn(remaining, callback=curve, reset_num_timesteps=model.num_timesteps == 0)
+    state["train_wall_s"] = curve.wall()
+    if not state["curve"] or state["curve"][-1]["steps"] < model.num_timesteps:
+        state["curve"].append(_point(model, state["train_wall_s"], evaluate()))
+    save_checkpoint(model, folder, state)
+    result = {
+        "name": name,
+        "commits": state["commits"],
+        "spec": state["spec"],
+        "sources": sources,
+        "phase1_wall_s": state["phase1_wall_s"],
+        "train_wall_s": round(state["train_wall_s"], 1),
+        "resumes": state["resumes"],
+        "num_timesteps": int(model.num_timesteps),
+        "stopped_by_wall_clock": state["train_wall_s"] >= args.max_wall_s,
+        "final_success": state["curve"][-1]["success"],
+        "curve": state["curve"],
+    }
+    result_path = os.path.join(args.out, f"{name}.json")
+    _write_json(result_path, result)
+    print(f"saved {result_path}", flush=True)
+    return result
+
+
+def _run_spec(args: argparse.Namespace) -> dict[str, Any]:
+    overrides = {k: _parse_value(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    keys = ("family", "method", "seed", "steps", "eval_every", "eval_episodes", "max_wall_s", "threads")
+    return {**{k: getattr(args, k) for k in keys[:-1]}, "overrides": overrides, "threads": args.threads}
+
+
+def _start_or_resume(args: argparse.Namespace, sources: list[str], folder: str, name: str) -> tuple[Any, dict[str, Any]]:
+    """A new model and run state, or the checkpointed ones (refused when the checkpoint holds another spec)."""
+    from sb3_mattar import MATTAR
+
+    spec = _run_spec(args)
+    loaded = load_checkpoint(folder, sources)
+    if loaded is None:
+        kwargs = {**METHODS[args.method], **spec["overrides"]}
+        model = MATTAR("PINPolicy", sources, seed=args.seed, verbose=0, n_threads=args.threads, **kwargs)
+        return model, {"spec": spec, "curve": [], "train_wall_s": 0.0, "phase1_wall_s": None, "resumes": 0, "commits": []}
+    model, state = loaded
+    if state["spec"] != spec:
+        raise SystemExit(f"{folder} holds a checkpoint of another spec:\n{state['spec']}\nvs\n{spec}")
+    state["resumes"] += 1
+    state.setdefault("commits", [])
+    print(f"resumed {name} at {model.num_timesteps} steps ({state['train_wall_s']:.0f} s of training)", flush=True)
+    return model, state
+
+
+def _point(model: Any, wall_s: float, success: dict[str, float]) -> dict[str, Any]:
+    return {
+        "steps": int(model.num_timesteps),
+        "wall_s": round(wall_s, 1),
+        "n_updates": int(model._n_updates),
+        "success": success,
+    }
+
+
+def _curve_callback(model: Any, state: dict[str, Any], args: argparse.Namespace, evaluate: Any, folder: str) -> Any:
+    """The callback that evaluates every ``eval_every`` steps and checkpoints every ``checkpoint_every``
+    seconds of training (evaluation and checkpoint time are not training time)."""
+    from stable_baselines3.common.callbacks import BaseCallback
 
     class Curve(BaseCallback):
-        """Evaluate every ``eval_every`` steps and checkpoint every ``checkpoint_every`` seconds (training time)."""
-
         def __init__(self) -> None:
             super().__init__()
             self.t0 = time.perf_counter()
@@ -163,15 +197,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         def _on_step(self) -> bool:
             if self.num_timesteps >= self.next_eval:
                 pause = time.perf_counter()
-                point = {
-                    "steps": int(self.num_timesteps),
-                    "wall_s": round(self.wall(), 1),
-                    "n_updates": int(model._n_updates),
-                    "success": evaluate(),
-                }
+                point = _point(model, self.wall(), evaluate())
                 state["curve"].append(point)
                 print(json.dumps(point), flush=True)
-                self.t0 += time.perf_counter() - pause  # evaluation time is not training time
+                self.t0 += time.perf_counter() - pause
                 self.next_eval = self.num_timesteps + args.eval_every
             return self.wall() < args.max_wall_s
 
@@ -184,37 +213,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 self.last_ckpt = time.perf_counter()
                 self.t0 += self.last_ckpt - pause
 
-    curve = Curve()
-    remaining = args.steps - model.num_timesteps
-    if remaining > 0 and curve.wall() < args.max_wall_s:
-        model.learn(remaining, callback=curve, reset_num_timesteps=model.num_timesteps == 0)
-    state["train_wall_s"] = curve.wall()
-    if not state["curve"] or state["curve"][-1]["steps"] < model.num_timesteps:
-        state["curve"].append(
-            {
-                "steps": int(model.num_timesteps),
-                "wall_s": round(state["train_wall_s"], 1),
-                "n_updates": int(model._n_updates),
-                "success": evaluate(),
-            }
-        )
-    save_checkpoint(model, folder, state)
-    result = {
-        "name": name,
-        "commits": state["commits"],
-        "spec": spec,
-        "sources": sources,
-        "phase1_wall_s": state["phase1_wall_s"],
-        "train_wall_s": round(state["train_wall_s"], 1),
-        "resumes": state["resumes"],
-        "num_timesteps": int(model.num_timesteps),
-        "stopped_by_wall_clock": state["train_wall_s"] >= args.max_wall_s,
-        "final_success": state["curve"][-1]["success"],
-        "curve": state["curve"],
-    }
-    _write_json(result_path, result)
-    print(f"saved {result_path}", flush=True)
-    return result
+    return Curve()
 
 
 def compare_with(args: argparse.Namespace, argv: list[str]) -> None:

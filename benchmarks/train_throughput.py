@@ -155,7 +155,7 @@ def _print(label: str, r: dict) -> None:
     )
 
 
-def main() -> None:
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="*", default=list(TASKS))
     parser.add_argument(
@@ -168,37 +168,43 @@ def main() -> None:
     parser.add_argument("--compare-with", default=None, help="folder holding another copy of sb3_mattar/ (the baseline)")
     parser.add_argument("--rounds", type=int, default=1, help="alternating rounds with --compare-with")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "train_throughput.json"))
-    args = parser.parse_args()
+    return parser
 
+
+def single_tasks(args: argparse.Namespace) -> tuple[list[dict], list[dict]]:
+    """Every task at every thread count; with ``--compare-with`` alternating with the baseline, and the ratios."""
     results, comparisons = [], []
     for task in args.tasks:
         for threads in args.threads:
             for _ in range(args.rounds if args.compare_with else 1):
-                if args.compare_with:
-                    base = measure_elsewhere(args.compare_with, task, threads, args)
+                base = measure_elsewhere(args.compare_with, task, threads, args) if args.compare_with else None
+                if base is not None:
                     _print("baseline", base)
                 r = measure(task, threads, args.steps, args.n_envs, args.updates)
                 results.append(r)
                 _print("this", r)
-                if args.compare_with:
-                    comparisons.append(
-                        {
-                            "task": task,
-                            "torch_threads": threads,
-                            "baseline": base,
-                            "this": r,
-                            "speedup_env_steps_per_s": round(r["env_steps_per_s"] / base["env_steps_per_s"], 3),
-                            "speedup_update": round(base["ms_per_update"] / r["ms_per_update"], 3),
-                            "load_avg": os.getloadavg() if hasattr(os, "getloadavg") else None,
-                        }
-                    )
-                    c = comparisons[-1]
+                if base is not None:
+                    c = {
+                        "task": task,
+                        "torch_threads": threads,
+                        "baseline": base,
+                        "this": r,
+                        "speedup_env_steps_per_s": round(r["env_steps_per_s"] / base["env_steps_per_s"], 3),
+                        "speedup_update": round(base["ms_per_update"] / r["ms_per_update"], 3),
+                        "load_avg": os.getloadavg() if hasattr(os, "getloadavg") else None,
+                    }
+                    comparisons.append(c)
                     print(f"          speedup: {c['speedup_env_steps_per_s']}x env-steps/s, {c['speedup_update']}x per update")
-    source_sets = []
+    return results, comparisons
+
+
+def source_sets(args: argparse.Namespace) -> list[dict]:
+    """The four-source sets: ms per per-task and per summed update, and learn()'s env steps per second."""
+    measured = []
     for family in args.source_sets:
         for threads in args.threads:
             r = measure_sources(family, threads, args.steps, args.n_envs, max(2, args.updates // 10))
-            source_sets.append(r)
+            measured.append(r)
             print(
                 f"{family} 2/4/7/9 threads={threads}: {r['ms_per_update_per_task']} ms per per-task update "
                 f"(mean {r['ms_per_update_mean_over_tasks']}), {r['ms_per_summed_update']} ms per summed update; "
@@ -206,6 +212,13 @@ def main() -> None:
                 f"{r['learn_gradient_steps_0.25']['env_steps_per_s']} at 0.25",
                 flush=True,
             )
+    return measured
+
+
+def main() -> None:
+    args = make_parser().parse_args()
+    results, comparisons = single_tasks(args)
+    sets = source_sets(args)
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     payload = {
         "benchmark": "train_throughput",
@@ -213,7 +226,7 @@ def main() -> None:
         "torch": th.__version__,
         "settings": {"batch_size": 32, "gradient_steps_per_episode": 1.0, "agent": "GRU 64", "steps": args.steps},
         "results": results,
-        "source_sets": source_sets,
+        "source_sets": sets,
     }
     if comparisons:
         payload["baseline"] = args.compare_with

@@ -181,7 +181,12 @@ def plot(out: str, rep, paths: dict, unseen: int, grid: int = 15) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
-    unseen_goal = UNSEEN_GOALS[unseen]
+    _plot_bars(plt, out, rep, unseen)
+    _plot_paths(plt, Line2D, out, paths, unseen, grid)
+
+
+def _plot_bars(plt, out: str, rep, unseen: int) -> None:
+    """``weights.png`` (mu per source) and ``source_errors.png`` (the forward model's error per source)."""
     bar_labels = [source_name(k).replace(" (", "\n(") for k in range(len(SOURCES))]
     for fname, values, title, ylabel in (
         (
@@ -207,6 +212,10 @@ def plot(out: str, rep, paths: dict, unseen: int, grid: int = 15) -> None:
         fig.savefig(os.path.join(out, fname), dpi=120)
         plt.close(fig)
 
+
+def _plot_paths(plt, Line2D, out: str, paths: dict, unseen: int, grid: int) -> None:
+    """``trajectories.png``: the grid, the goals, and every greedy path (one line style per agent)."""
+    unseen_goal = UNSEEN_GOALS[unseen]
     fig, ax = plt.subplots(figsize=(8, 6))
     ax.set_xlim(-0.5, grid - 0.5)
     ax.set_ylim(grid - 0.5, -0.5)  # row 0 (north) at the top
@@ -250,6 +259,30 @@ def plot(out: str, rep, paths: dict, unseen: int, grid: int = 15) -> None:
     fig.tight_layout()
     fig.savefig(os.path.join(out, "trajectories.png"), dpi=120)
     plt.close(fig)
+
+
+def greedy_paths(model: MATTAR, unseen: str, k_unseen: int, seed: int) -> dict:
+    """Label -> (greedy positions ``[T+1, 2, 2]``, source index or None) on every source goal and the unseen one."""
+    paths = {source_name(k): (rollout(model, SOURCES[k], SOURCE_GOALS[k], seed=seed)[0], k) for k in range(len(SOURCES))}
+    paths[unseen_name(k_unseen)] = (rollout(model, unseen, UNSEEN_GOALS[k_unseen], seed=seed)[0], None)
+    return paths
+
+
+def run_ablations(args: argparse.Namespace, profile: dict, unseen: str, summary: dict, progress: bool) -> None:
+    """Train and transfer "w/o task rep." and "0 task rep." the same way; their figures go into ``summary``."""
+    for method in ("w/o task rep.", "0 task rep."):
+        t0 = time.time()
+        ablation = train(method, profile, args.seed, args.verbose, args.threads, progress)
+        summary["source_success_by_method"][method] = source_success(ablation, args.seed, args.episodes)
+        measured = zero_shot(ablation, unseen, profile, args.seed, args.episodes)
+        summary["zero_shot"][method] = measured[0]["success_rate"]
+        if args.all_unseen:
+            table = all_unseen(ablation, profile, args.seed, args.episodes, done={unseen: measured})[0]
+            summary["zero_shot_all_unseen"][method] = table
+        summary["seconds"][method] = round(time.time() - t0, 1)
+        mean_src = np.mean(list(summary["source_success_by_method"][method].values()))
+        zero = summary["zero_shot"][method]
+        print(f"{method}: mean source success {mean_src:.2f}, zero-shot success on {unseen}: {zero:.2f}")
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -300,11 +333,7 @@ def main() -> None:
     print(f"nearest goals: {summary['nearest_sources']}")
     print(f"MATTAR zero-shot success on {unseen}: {result['success_rate']:.2f}")
 
-    paths = {}
-    for k in range(len(SOURCES)):
-        paths[source_name(k)] = (rollout(model, SOURCES[k], SOURCE_GOALS[k], seed=args.seed)[0], k)
-    paths[unseen_name(args.unseen)] = (rollout(model, unseen, UNSEEN_GOALS[args.unseen], seed=args.seed)[0], None)
-    plot(args.out, rep, paths, args.unseen)
+    plot(args.out, rep, greedy_paths(model, unseen, args.unseen, args.seed), args.unseen)
 
     if args.all_unseen:
         print("[MATTAR] adapting to all eight unseen goals", flush=True)
@@ -312,19 +341,7 @@ def main() -> None:
         summary["zero_shot_all_unseen"], summary["weights_all_unseen"] = {"MATTAR": success}, weights
         print("mu, top two, per unseen goal:", weights)
     if args.ablations:
-        for method in ("w/o task rep.", "0 task rep."):
-            t0 = time.time()
-            ablation = train(method, profile, args.seed, args.verbose, args.threads, progress)
-            summary["source_success_by_method"][method] = source_success(ablation, args.seed, args.episodes)
-            measured = zero_shot(ablation, unseen, profile, args.seed, args.episodes)
-            summary["zero_shot"][method] = measured[0]["success_rate"]
-            if args.all_unseen:
-                table = all_unseen(ablation, profile, args.seed, args.episodes, done={unseen: measured})[0]
-                summary["zero_shot_all_unseen"][method] = table
-            summary["seconds"][method] = round(time.time() - t0, 1)
-            mean_src = np.mean(list(summary["source_success_by_method"][method].values()))
-            zero = summary["zero_shot"][method]
-            print(f"{method}: mean source success {mean_src:.2f}, zero-shot success on {unseen}: {zero:.2f}")
+        run_ablations(args, profile, unseen, summary, progress)
     if args.all_unseen:
         print_all_unseen(summary["zero_shot_all_unseen"])
         plot_all_unseen(args.out, summary["zero_shot_all_unseen"])

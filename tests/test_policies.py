@@ -10,7 +10,8 @@ import torch as th
 from conftest import MockTeamEnv
 
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
-from sb3_mattar.mattar.policies import EntityAttention, EntityEmbedding, PINPolicy
+from sb3_mattar.mattar.networks import EntityAttention, EntityEmbedding
+from sb3_mattar.mattar.policies import PINPolicy
 
 
 def make_policy(env: MockTeamEnv, **kwargs) -> PINPolicy:
@@ -80,7 +81,7 @@ def test_entity_attention_folded_equals_textbook_attention(n_heads):
 def test_networks_equal_their_textbook_forms(n_heads):
     """Agent network and mixer, written out plainly (per-type embeddings, textbook attention, concatenated
     inputs): the folded modules compute the same functions."""
-    from sb3_mattar.mattar.policies import _contiguous_split, _state_tokens
+    from sb3_mattar.mattar.networks import _contiguous_split, _state_tokens
 
     env = MockTeamEnv(n_agents=3, n_enemies=2)
     policy = make_policy(env, n_heads=n_heads, attn_dim=16)

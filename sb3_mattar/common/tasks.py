@@ -11,6 +11,7 @@ from typing import Any
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_mattar.common.team_env import is_team_space
 from sb3_mattar.common.vec_env import EnvCopyError, get_layout, make_team_vec_env
 
 TEAM_OBS_KEYS = ("obs", "state", "action_mask")
@@ -43,14 +44,15 @@ def make_task_vec_env(
 def check_team_spaces(vec_env: VecEnv, original: Any = None) -> None:
     """Raise a TypeError unless ``vec_env`` has TeamEnv spaces (Dict obs/state/action_mask, MultiDiscrete)."""
     obs_space, act_space = vec_env.observation_space, vec_env.action_space
+    if is_team_space(obs_space, act_space):
+        return
     what = type(original).__name__ if original is not None else type(vec_env).__name__
-    if not isinstance(obs_space, spaces.Dict) or any(k not in obs_space.spaces for k in TEAM_OBS_KEYS):
-        raise TypeError(
-            f"expected a PettingZoo ParallelEnv or a TeamEnv (observation space Dict with keys {TEAM_OBS_KEYS}), "
-            f"got {what} with observation space {obs_space}"
-        )
-    if not isinstance(act_space, spaces.MultiDiscrete):
+    if is_team_space(obs_space, spaces.MultiDiscrete([1])):
         raise TypeError(f"expected a team action space MultiDiscrete([n_actions] * n_agents), got {what} with {act_space}")
+    raise TypeError(
+        f"expected a PettingZoo ParallelEnv or a TeamEnv (observation space Dict with keys {TEAM_OBS_KEYS}), "
+        f"got {what} with observation space {obs_space}"
+    )
 
 
 def _first_attr(vec_env: VecEnv, name: str) -> Any:

@@ -66,6 +66,17 @@ def is_team_space(observation_space: spaces.Space, action_space: spaces.Space) -
     )
 
 
+def flat_layout(what: str, n_agents: int, obs_dim: int, state_dim: int, n_actions: int) -> EntityLayout:
+    """The fallback of an env that declares no entity layout (one own token per observation), with a warning."""
+    warnings.warn(
+        f"{what} declares no entity layout: each agent's observation is read as one own token (EntityLayout.flat), "
+        "so this task cannot transfer across team sizes",
+        UserWarning,
+        stacklevel=4,
+    )
+    return EntityLayout.flat(n_agents, obs_dim, state_dim, n_actions)
+
+
 class TeamEnv(gym.Env):
     """A cooperative PettingZoo ``ParallelEnv`` as a gymnasium env with team spaces.
 
@@ -170,13 +181,7 @@ class TeamEnv(gym.Env):
         if layout is None:
             layout = getattr(self.parallel_env, "layout", None)
         if layout is None:
-            warnings.warn(
-                f"{type(self.parallel_env).__name__} declares no entity layout: each agent's observation is read as one "
-                "own token (EntityLayout.flat), so this task cannot transfer across team sizes",
-                UserWarning,
-                stacklevel=3,
-            )
-            return EntityLayout.flat(self.n_agents, obs_dim, state_dim, self.n_actions)
+            return flat_layout(type(self.parallel_env).__name__, self.n_agents, obs_dim, state_dim, self.n_actions)
         if not isinstance(layout, EntityLayout):
             raise TypeError(f"layout must be an EntityLayout, got {type(layout).__name__}")
         for what, declared, found in (

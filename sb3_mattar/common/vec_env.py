@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import copy
 import time
-import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -27,7 +26,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvO
 
 from sb3_mattar.common.batched import BatchedParallelEnv, BatchedTaskCore
 from sb3_mattar.common.layout import EntityLayout
-from sb3_mattar.common.team_env import TaskContractError, TeamEnv, is_team_space, team_spaces
+from sb3_mattar.common.team_env import TaskContractError, TeamEnv, flat_layout, is_team_space, team_spaces
 
 
 class TeamVecEnv(VecEnv):
@@ -376,14 +375,9 @@ def get_layout(env: Any) -> EntityLayout:
         if isinstance(layout, EntityLayout):
             return layout
         if is_team_space(env.observation_space, env.action_space):
-            warnings.warn(
-                f"the envs of {type(env).__name__} declare no entity layout: each agent's observation is read as one own "
-                "token (EntityLayout.flat), so this task cannot transfer across team sizes",
-                UserWarning,
-                stacklevel=2,
-            )
             obs, mask = env.observation_space["obs"], env.observation_space["action_mask"]
-            return EntityLayout.flat(obs.shape[0], obs.shape[1], env.observation_space["state"].shape[0], mask.shape[1])
+            state_dim = env.observation_space["state"].shape[0]
+            return flat_layout(f"the envs of {type(env).__name__}", obs.shape[0], obs.shape[1], state_dim, mask.shape[1])
     for candidate in (env, getattr(env, "unwrapped", None)):
         layout = getattr(candidate, "layout", None)
         if isinstance(layout, EntityLayout):

@@ -30,268 +30,32 @@ This module imports neither JAX nor JaxMARL until a simulator is built, so regis
 
 from __future__ import annotations
 
-import functools
-import io
-import re
-import sys
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from sb3_mattar.common.batched import BatchedParallelEnv, BatchedTaskCore
-from sb3_mattar.common.layout import EntityGroup, EntityLayout
-
-# SMAX's unit types, in SMAX's index order; the one-hot in every token runs over all six.
-SMAX_UNIT_TYPES = ("marine", "marauder", "stalker", "zealot", "zergling", "hydralisk")
-# SMAC's map-name letters -> SMAX unit type index
-_UNIT_LETTERS = {"m": 0, "s": 2, "z": 3}
-N_UNIT_TYPES = len(SMAX_UNIT_TYPES)
-N_BASIC_ACTIONS = 5  # SMAX: 0-3 move (diagonal directions rotated), 4 stop; attacks follow
-STOP_ACTION = 4  # the no-op of a dead agent
-OWN_WIDTH = 5 + N_UNIT_TYPES
-UNIT_WIDTH = 9 + N_UNIT_TYPES
-STATE_UNIT_WIDTH = 7 + N_UNIT_TYPES
-DEFAULT_EPISODE_LIMIT = 100  # SMAX's max_steps
-
-# The paper's maps that SMAX can express (Tables 1 and 3; 3s4z and 3s5z_vs_3s7z from Table 6 / Figure 4).
-SMAX_MARINE_MAPS = (
-    "3m", "4m", "5m", "6m", "7m", "8m", "9m", "10m",
-    "4m_vs_5m", "5m_vs_6m", "6m_vs_7m", "7m_vs_8m", "8m_vs_9m", "9m_vs_10m", "10m_vs_11m", "10m_vs_12m",
-)  # fmt: skip
-SMAX_SZ_MAPS = ("1s8z", "1s9z", "2s3z", "2s8z", "2s9z", "3s4z", "3s5z", "3s5z_vs_3s6z", "3s5z_vs_3s7z", "7s3z")
-SMAX_MAPS = SMAX_MARINE_MAPS + SMAX_SZ_MAPS
-
-# Transfer profiles: the paper's source tasks and its unseen tasks (Table 3: marines, Table 1: stalkers/zealots).
-SMAX_MARINE_SOURCES = ("5m", "5m_vs_6m", "8m_vs_9m", "10m_vs_11m")
-SMAX_MARINE_UNSEEN = ("3m", "4m", "4m_vs_5m", "6m", "6m_vs_7m", "7m", "7m_vs_8m", "8m", "9m", "9m_vs_10m", "10m", "10m_vs_12m")
-SMAX_SZ_SOURCES = ("2s3z", "3s5z", "3s5z_vs_3s6z")
-SMAX_SZ_UNSEEN = ("1s8z", "1s9z", "2s8z", "2s9z", "7s3z")
-# also unseen in the paper, outside Table 1: Table 6 (3s4z) and Figure 4c (3s5z_vs_3s7z)
-SMAX_SZ_EXTRA_UNSEEN = ("3s4z", "3s5z_vs_3s7z")
-SMAX_FAMILIES = {
-    "smax-marines": {"sources": SMAX_MARINE_SOURCES, "unseen": SMAX_MARINE_UNSEEN},
-    "smax-sz": {"sources": SMAX_SZ_SOURCES, "unseen": SMAX_SZ_UNSEEN},
-}
-
-_INSTALL_HINT = "SMAX needs JaxMARL: pip install 'sb3_mattar[smax]'"
-
-
-def smax_env_id(map_name: str) -> str:
-    """The gymnasium id of a SMAX map, e.g. ``mattar/SMAX-3m-v0``."""
-    return f"mattar/SMAX-{map_name}-v0"
-
-
-# -- map names -------------------------------------------------------------------------------------
-def parse_map(map_name: str) -> tuple[tuple[int, ...], tuple[int, ...]]:
-    """Unit types (SMAX indices) of the allies and the enemies of a SMAC-style map name.
-
-    ``"5m_vs_6m"`` -> 5 marines against 6; ``"2s3z"`` -> 2 stalkers and 3 zealots on each side.
-
-    :param map_name: a map name made of ``<count><m|s|z>`` parts, optionally ``<allies>_vs_<enemies>``.
-    :return: ``(ally unit types, enemy unit types)``
-    """
-    if not isinstance(map_name, str):
-        raise TypeError(f"map_name must be a str, got {type(map_name).__name__}")
-    if map_name.upper().startswith("MMM"):
-        raise ValueError(
-            f"SMAX cannot express the MMM series ({map_name!r}): it needs medivacs (healing units), "
-            f"and SMAX has no medivac. SMAX unit types: {', '.join(SMAX_UNIT_TYPES)}"
-        )
-    sides = map_name.split("_vs_")
-    if len(sides) > 2 or not all(re.fullmatch(r"(\d+[msz])+", side) for side in sides):
-        raise ValueError(
-            f"unknown SMAX map {map_name!r}: expected SMAC-style names like '3m', '5m_vs_6m', '2s3z', "
-            f"'3s5z_vs_3s6z' (letters m marine, s stalker, z zealot); the paper's maps: {', '.join(SMAX_MAPS)}"
-        )
-    teams = tuple(_parse_team(side) for side in sides)
-    allies, enemies = teams if len(teams) == 2 else (teams[0], teams[0])
-    if not allies or not enemies:
-        raise ValueError(f"SMAX map {map_name!r} needs at least one unit on each side")
-    return allies, enemies
-
-
-def _parse_team(spec: str) -> tuple[int, ...]:
-    types: list[int] = []
-    for count, letter in re.findall(r"(\d+)([msz])", spec):
-        types += [_UNIT_LETTERS[letter]] * int(count)
-    return tuple(types)
-
-
-def smax_layout(map_name: str) -> EntityLayout:
-    """The entity layout of a SMAX map (needs no JAX)."""
-    allies, enemies = parse_map(map_name)
-    n_allies, n_enemies = len(allies), len(enemies)
-    return EntityLayout(
-        n_agents=n_allies,
-        own_width=OWN_WIDTH,
-        obs_groups=(EntityGroup("ally", n_allies - 1, UNIT_WIDTH), EntityGroup("enemy", n_enemies, UNIT_WIDTH)),
-        state_groups=(EntityGroup("agent", n_allies, STATE_UNIT_WIDTH), EntityGroup("enemy", n_enemies, STATE_UNIT_WIDTH)),
-        n_basic_actions=N_BASIC_ACTIONS,
-        target_group="enemy",
-        agent_state_group="agent",
-    )
-
-
-# -- the JAX simulator -----------------------------------------------------------------------------
-@functools.cache
-def _import_jax() -> tuple[Any, Any, Any]:
-    # jaxmarl prints about optional submodules on import, and one of its modules resets sys.stdout
-    # and sys.stderr to sys.__stdout__ / sys.__stderr__: silence the prints, then restore all four
-    saved = sys.stdout, sys.stderr, sys.__stdout__, sys.__stderr__
-    sys.stdout = sys.__stdout__ = io.StringIO()
-    try:
-        import jax
-        import jax.numpy as jnp
-        from jaxmarl.environments import smax as jaxmarl_smax
-    except ImportError as exc:
-        raise ImportError(f"{_INSTALL_HINT} ({exc})") from exc
-    finally:
-        sys.stdout, sys.stderr, sys.__stdout__, sys.__stderr__ = saved
-    return jax, jnp, jaxmarl_smax
-
-
-class SMAXSimulator:
-    """Jitted, vmapped SMAX functions of one map: a batched reset and a batched auto-reset step.
-
-    Build it with :func:`get_simulator`, which caches one per configuration so that JAX compiles
-    each (map, batch size) once per process. ``reset(keys)`` returns ``(keys, states, views)``;
-    ``step(keys, states, actions)`` returns ``(keys, states, views, final_views, reward, terminated,
-    truncated, won)``, where copies whose episode ended are already reset in ``states``/``views``
-    and ``final_views`` are the views at the end of the step. A view is ``(obs [B, n, obs_dim],
-    state [B, state_dim], action mask [B, n, n_actions])``.
-
-    :param map_name: SMAC-style map name.
-    :param episode_limit: steps after which an episode is truncated.
-    :param enemy_attack_mode: the heuristic enemy's target choice, ``"closest"`` or ``"random"``.
-    """
-
-    def __init__(self, map_name: str, episode_limit: int = DEFAULT_EPISODE_LIMIT, enemy_attack_mode: str = "closest") -> None:
-        jax, jnp, jaxmarl_smax = _import_jax()
-        if int(episode_limit) < 1:
-            raise ValueError(f"episode_limit must be >= 1, got {episode_limit}")
-        if enemy_attack_mode not in ("closest", "random"):
-            raise ValueError(f"enemy_attack_mode must be 'closest' or 'random', got {enemy_attack_mode!r}")
-        allies, enemies = parse_map(map_name)
-        self.map_name = map_name
-        self.episode_limit = int(episode_limit)
-        self.layout = smax_layout(map_name)
-        self.n_allies, self.n_enemies = len(allies), len(enemies)
-        scenario = jaxmarl_smax.Scenario(
-            unit_types=jnp.array(allies + enemies, dtype=jnp.uint8),
-            num_allies=self.n_allies,
-            num_enemies=self.n_enemies,
-            smacv2_position_generation=False,
-            smacv2_unit_type_generation=False,
-        )
-        self.env = jaxmarl_smax.HeuristicEnemySMAX(
-            scenario=scenario, max_steps=self.episode_limit, attack_mode=enemy_attack_mode
-        )
-        self._jax, self._jnp = jax, jnp
-        # for observer i, the other allies in index order (a static gather index)
-        self._ally_index = np.array(
-            [[j for j in range(self.n_allies) if j != i] for i in range(self.n_allies)], dtype=np.int32
-        )
-        self.reset = jax.jit(jax.vmap(self._reset_one))
-        self.step = jax.jit(jax.vmap(self._step_one))
-
-    # -- one copy (vmapped above) --------------------------------------------------------------
-    def _reset_one(self, key: Any) -> tuple[Any, Any, tuple]:
-        key, reset_key = self._jax.random.split(key)
-        _, state = self.env.reset(reset_key)
-        return key, self._strong(state), self._observe(state.state)
-
-    def _step_one(self, key: Any, state: Any, actions: Any) -> tuple:
-        jnp = self._jnp
-        key, step_key = self._jax.random.split(key)
-        joint = {agent: actions[i] for i, agent in enumerate(self.env.agents)}
-        _, state, rewards, _, _ = self.env.step_env(step_key, state, joint)
-        state = self._strong(state)
-        alive = state.state.unit_alive
-        allies_dead = ~jnp.any(alive[: self.n_allies])
-        enemies_dead = ~jnp.any(alive[self.n_allies :])
-        terminated = allies_dead | enemies_dead
-        truncated = (state.state.step >= self.episode_limit) & ~terminated
-        won = enemies_dead & ~allies_dead
-        # every ally gets the same team reward in SMAX
-        reward = rewards[self.env.agents[0]].astype(jnp.float32)
-        final = self._observe(state.state)
-        # auto-reset inside the same call: no second dispatch for ended episodes
-        reset_key, reset_state, reset_view = self._reset_one(key)
-        done = terminated | truncated
-        key, state, view = self._jax.tree.map(
-            lambda a, b: jnp.where(done, a, b), (reset_key, reset_state, reset_view), (key, state, final)
-        )
-        return key, state, view, final, reward, terminated, truncated, won
-
-    def _strong(self, tree: Any) -> Any:
-        # SMAX types some state leaves weakly at reset but not after a step: one type for both
-        # keeps JAX from compiling the step a second time
-        jnp = self._jnp
-        return self._jax.tree.map(lambda x: jnp.asarray(x).astype(jnp.asarray(x).dtype), tree)
-
-    # -- features ------------------------------------------------------------------------------
-    def _observe(self, s: Any) -> tuple[Any, Any, Any]:
-        """``(obs [n_allies, obs_dim], state [state_dim], action mask [n_allies, n_actions])`` of a SMAX state."""
-        jnp, env, na = self._jnp, self.env, self.n_allies
-        types = s.unit_types.astype(jnp.int32)
-        alive = s.unit_alive
-        health = s.unit_health / env.unit_type_health[types]
-        cooldown = jnp.clip(s.unit_weapon_cooldowns / env.unit_type_weapon_cooldowns[types], 0.0, 1.0)
-        one_hot = self._jax.nn.one_hot(types, N_UNIT_TYPES)
-        move = s.prev_movement_actions
-        size = jnp.array([env.map_width, env.map_height], dtype=jnp.float32)
-        alive_f = alive.astype(jnp.float32)
-
-        # own tokens [na, OWN_WIDTH]
-        own = jnp.concatenate(
-            [alive_f[:na, None], health[:na, None], s.unit_positions[:na] / size, cooldown[:na, None], one_hot[:na]], axis=-1
-        )
-        own = own * alive_f[:na, None]
-
-        # tokens of every unit as seen by every ally [na, n_units, UNIT_WIDTH]
-        sight = env.unit_type_sight_ranges[types[:na]][:, None]
-        rel = s.unit_positions[None, :, :] - s.unit_positions[:na, None, :]
-        dist = jnp.linalg.norm(rel, axis=-1)
-        visible = (dist < sight) & alive[None, :] & alive[:na, None]
-        in_range = (dist < env.unit_type_attack_ranges[types[:na]][:, None]) & visible
-        n_units = alive.shape[0]
-        per_unit = jnp.concatenate([health[:, None], move, cooldown[:, None], one_hot], axis=-1)  # what anyone sees of unit j
-        tokens = jnp.concatenate(
-            [
-                visible[..., None],
-                in_range[..., None],
-                jnp.broadcast_to(per_unit[None, :, :1], (na, n_units, 1)),
-                rel / sight[..., None],
-                (dist / sight)[..., None],
-                jnp.broadcast_to(per_unit[None, :, 1:], (na, n_units, per_unit.shape[-1] - 1)),
-            ],
-            axis=-1,
-        ).astype(jnp.float32)
-        tokens = jnp.clip(tokens * visible[..., None], -1.0, 1.0)
-        ally_tokens = tokens[jnp.arange(na)[:, None], self._ally_index]  # [na, na-1, W]
-        enemy_tokens = tokens[:, na:]
-        obs = jnp.concatenate([own, ally_tokens.reshape(na, -1), enemy_tokens.reshape(na, -1)], axis=-1)
-
-        # state tokens [n_units, STATE_UNIT_WIDTH]
-        centred = jnp.clip((s.unit_positions - size / 2) / (size / 2), -1.0, 1.0)
-        state_tokens = jnp.concatenate([alive_f[:, None], health[:, None], centred, cooldown[:, None], move, one_hot], axis=-1)
-        state = (state_tokens * alive_f[:, None]).reshape(-1)
-
-        # available actions: moves if alive, stop always, attack enemy j if alive and in range
-        basic = jnp.concatenate(
-            [jnp.broadcast_to(alive[:na, None], (na, N_BASIC_ACTIONS - 1)), jnp.ones((na, 1), dtype=bool)], axis=-1
-        )
-        mask = jnp.concatenate([basic, in_range[:, na:]], axis=-1).astype(jnp.int8)
-        return obs.astype(jnp.float32), state.astype(jnp.float32), mask
-
-
-@functools.cache
-def get_simulator(
-    map_name: str, episode_limit: int = DEFAULT_EPISODE_LIMIT, enemy_attack_mode: str = "closest"
-) -> SMAXSimulator:
-    """The (cached) simulator of a map: one per configuration and process, so JAX compiles once."""
-    return SMAXSimulator(map_name, episode_limit, enemy_attack_mode)
+from sb3_mattar.envs.smax_maps import (
+    DEFAULT_EPISODE_LIMIT,
+    N_BASIC_ACTIONS,
+    N_UNIT_TYPES,
+    SMAX_FAMILIES,
+    SMAX_MAPS,
+    SMAX_MARINE_MAPS,
+    SMAX_MARINE_SOURCES,
+    SMAX_MARINE_UNSEEN,
+    SMAX_SZ_EXTRA_UNSEEN,
+    SMAX_SZ_MAPS,
+    SMAX_SZ_SOURCES,
+    SMAX_SZ_UNSEEN,
+    SMAX_UNIT_TYPES,
+    STOP_ACTION,
+    parse_map,
+    smax_env_id,
+    smax_layout,
+)
+from sb3_mattar.envs.smax_simulator import SMAXSimulator, get_simulator, import_jax
 
 
 # -- numpy-facing batched core ---------------------------------------------------------------------
@@ -432,19 +196,19 @@ class SMAXCore(BatchedTaskCore):
 
 def _keys_from_seeds(seeds: Sequence[int] | np.ndarray) -> np.ndarray:
     """``jax.random.PRNGKey(seed)`` of each seed, as a numpy ``[len(seeds), 2]`` uint32 array."""
-    jax, _, _ = _import_jax()
+    jax, _, _ = import_jax()
     return np.stack([np.asarray(jax.random.PRNGKey(int(s) % (2**32))) for s in seeds])
 
 
 def _to_host(tree: Any) -> Any:
     """Copy JAX arrays to numpy in one transfer (writable copies)."""
-    jax, _, _ = _import_jax()
+    jax, _, _ = import_jax()
     return jax.tree.map(np.array, jax.device_get(tree))
 
 
 def _scatter(target: Any, source: Any, idx: np.ndarray) -> Any:
     """A copy of ``target`` with rows ``idx`` taken from ``source`` (numpy pytrees of one structure and shape)."""
-    jax, _, _ = _import_jax()
+    jax, _, _ = import_jax()
     if len(idx) == 0:
         return target
 
@@ -511,3 +275,28 @@ def smax_tasks() -> dict[str, tuple[type[SMAXParallelEnv], dict[str, Any]]]:
 def unsupported_smax_ids() -> dict[str, str]:
     """Gymnasium id -> map name of the MMM maps: registered only so that making one says why it cannot be."""
     return {smax_env_id(map_name): map_name for map_name in SMAX_UNSUPPORTED_MAPS}
+
+
+__all__ = [
+    "DEFAULT_EPISODE_LIMIT",
+    "N_BASIC_ACTIONS",
+    "N_UNIT_TYPES",
+    "STOP_ACTION",
+    "SMAX_FAMILIES",
+    "SMAX_MAPS",
+    "SMAX_MARINE_MAPS",
+    "SMAX_MARINE_SOURCES",
+    "SMAX_MARINE_UNSEEN",
+    "SMAX_SZ_EXTRA_UNSEEN",
+    "SMAX_SZ_MAPS",
+    "SMAX_SZ_SOURCES",
+    "SMAX_SZ_UNSEEN",
+    "SMAX_UNIT_TYPES",
+    "SMAXCore",
+    "SMAXParallelEnv",
+    "SMAXSimulator",
+    "get_simulator",
+    "parse_map",
+    "smax_env_id",
+    "smax_layout",
+]

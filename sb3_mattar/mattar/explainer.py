@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_mattar.common.layout import OWN, EntityLayout
+from sb3_mattar.mattar.networks import module_key
 from sb3_mattar.mattar.transitions import TensorDict, TransitionData
 
 
@@ -216,16 +217,16 @@ class RepresentationExplainer(nn.Module):
         if layout.state_global:
             out_widths["state:global"] = in_widths["state:global"] = layout.state_global
         self.out_widths = out_widths
-        self.embed = nn.ModuleDict({_key(t): _mlp(w, d, d) for t, w in in_widths.items()})
+        self.embed = nn.ModuleDict({module_key(t): _mlp(w, d, d) for t, w in in_widths.items()})
         self.obs_attention, self.state_attention = _Attention(d, n_heads), _Attention(d, n_heads)
         self.context = _mlp(3 * d, d, d)
         # trunk of each output type: relu(W_t e_k + U_t c_j); split so the state tokens' part is
         # computed once per sample and only the sum is formed per (agent, token)
-        self.trunk = nn.ModuleDict({_key(t): nn.Linear(d, d) for t in out_widths})
-        self.trunk_ctx = nn.ModuleDict({_key(t): nn.Linear(d, d, bias=False) for t in out_widths})
+        self.trunk = nn.ModuleDict({module_key(t): nn.Linear(d, d) for t in out_widths})
+        self.trunk_ctx = nn.ModuleDict({module_key(t): nn.Linear(d, d, bias=False) for t in out_widths})
         # added to agent j's own state token: the one its action moves
         self.own_state_flag = nn.Parameter(th.zeros(d))
-        specs = [_HeadSpec(_key(t), d, head_hidden, w) for t, w in out_widths.items()]
+        specs = [_HeadSpec(module_key(t), d, head_hidden, w) for t, w in out_widths.items()]
         specs.append(_HeadSpec("reward", d, head_hidden, 1))
         self.hyper = _HyperHeads(specs, task_rep_dim, hyper_hidden)
 
@@ -266,7 +267,7 @@ class RepresentationExplainer(nn.Module):
     def _changes(self, batch: Mapping[str, th.Tensor], layout: EntityLayout, z: th.Tensor | np.ndarray) -> TensorDict:
         """The forward model's outputs: the predicted *change* of every token, and the reward (see :meth:`predict`)."""
         eta = self.generate(z)
-        emb = {t: self.embed[_key(t)](x) for t, x in self._input_tokens(batch, layout).items()}
+        emb = {t: self.embed[module_key(t)](x) for t, x in self._input_tokens(batch, layout).items()}
         own = emb[OWN]
         obs_types = [t for t in emb if t.startswith("obs:")]
         state_types = [t for t in emb if t.startswith("state:")]
@@ -275,19 +276,19 @@ class RepresentationExplainer(nn.Module):
         ctx = self.context(th.cat([own, h_obs, h_state], dim=-1))  # c_j [..., N, D]
         preds = {}
         for t, e in emb.items():
-            u = self.trunk_ctx[_key(t)](ctx)
+            u = self.trunk_ctx[module_key(t)](ctx)
             if t == OWN:
-                feat = self.trunk[_key(t)](e) + u
+                feat = self.trunk[module_key(t)](e) + u
             elif t in obs_types:
-                feat = self.trunk[_key(t)](e) + u.unsqueeze(-2)
+                feat = self.trunk[module_key(t)](e) + u.unsqueeze(-2)
             else:  # state tokens [..., L, D] -> one prediction per agent j [..., N, L, D]
-                feat = self.trunk[_key(t)](e).unsqueeze(-3) + u.unsqueeze(-2)
+                feat = self.trunk[module_key(t)](e).unsqueeze(-3) + u.unsqueeze(-2)
                 if t == f"state:{layout.agent_state_group}":
                     # agent j's own state token is token j of the group: only the diagonal (j, j) gets the flag
                     diagonal = feat.diagonal(dim1=-3, dim2=-2)  # a view [..., D, N]
                     diagonal += self.own_state_flag.unsqueeze(-1)
             # feat is a fresh sum that nothing else reads: the ReLU may overwrite it
-            preds[t] = _apply_head(F.relu(feat, inplace=True), eta[_key(t)])
+            preds[t] = _apply_head(F.relu(feat, inplace=True), eta[module_key(t)])
         preds["reward"] = _apply_head(ctx, eta["reward"]).squeeze(-1)
         return preds
 
@@ -373,11 +374,6 @@ class RepresentationExplainer(nn.Module):
 
     def forward(self, batch: Mapping[str, th.Tensor], z: th.Tensor | np.ndarray) -> th.Tensor:
         return self.loss(batch, z)
-
-
-def _key(token_type: str) -> str:
-    # nn.ModuleDict keys may not contain "."
-    return token_type.replace(".", "_").replace(":", "__")
 
 
 def _cat(tokens: list[th.Tensor], like: th.Tensor) -> th.Tensor:

@@ -1,4 +1,6 @@
-"""The value-decomposition losses as pure functions (no model state), so each is tested on its own."""
+"""The losses as pure functions (no model state), so each is tested on its own: the TD targets and loss of the
+value decomposition, and the transfer objective over mu (the explainer's J is
+:meth:`~sb3_mattar.mattar.explainer.RepresentationExplainer.loss`)."""
 
 from __future__ import annotations
 
@@ -54,3 +56,23 @@ def masked_td_loss(values: th.Tensor, targets: th.Tensor, filled: th.Tensor, n_t
     td = (values - targets) * filled
     n_filled = filled.reshape(n_tasks, -1).sum(1)
     return ((td**2).reshape(n_tasks, -1).sum(1) / n_filled).sum()
+
+
+def transfer_objective(
+    prediction_loss: th.Tensor, mu: th.Tensor, own_fit: th.Tensor, lambda_h: float, lambda_loc: float
+) -> tuple[th.Tensor, th.Tensor]:
+    """The objective minimised over mu at transfer, and mu's entropy (paper Section 2.1, plus a locality term).
+
+    ``J(sum_i mu_i z_i) + lambda_h * H(mu) + lambda_loc * sum_i mu_i J(z_i)``, with ``H(mu) = -sum_i mu_i log mu_i``.
+    A positive ``lambda_h`` *minimises* the entropy (a sparse mu). ``lambda_loc`` charges each source's weight
+    with that source's own loss on the new data, so a mixture is made of sources that each explain it
+    (0: the paper's objective).
+
+    :param prediction_loss: ``J`` of the blended representation on a batch of the new task (scalar).
+    :param mu: ``[n_sources]`` weights on the simplex.
+    :param own_fit: ``[n_sources]`` each source's own ``J(z_i)`` on the new task (no gradient).
+    :param lambda_h: weight of the entropy.
+    :param lambda_loc: weight of the locality term.
+    """
+    entropy = -(mu * th.log(mu.clamp(min=1e-12))).sum()
+    return prediction_loss + lambda_h * entropy + lambda_loc * (mu @ own_fit), entropy

@@ -29,7 +29,8 @@ from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batche
 from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buffers, save_checkpoint
 from sb3_mattar.mattar.hyperparameters import validate_learner
 from sb3_mattar.mattar.losses import masked_td_loss, td_targets
-from sb3_mattar.mattar.policies import MASKED_LOGIT, PINPolicy
+from sb3_mattar.mattar.networks import MASKED_LOGIT
+from sb3_mattar.mattar.policies import PINPolicy
 from sb3_mattar.mattar.rollout import TaskRunner, collect_rollout, group_by_layout, log_rollouts
 from sb3_mattar.mattar.task_registry import source_representation
 
@@ -67,10 +68,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
     :param gradient_steps: gradient steps per collected episode (may be fractional, e.g. 0.25).
     :param update_schedule: ``"per_task"`` or ``"summed"`` (see above).
     :param exploration_schedule: ``"per_task"`` (epsilon anneals over each task's own steps) or ``"global"``.
-    :param td_lambda: lambda of the TD(lambda) targets (0: 1-step double-Q targets as pymarl's QMIX).
-        The default 0.8 spreads a sparse success reward back along the episode in one update: on a
-        2-agent rendezvous task with a success-only reward (tests/test_learning.py) 1-step targets reach
-        0.03 greedy success after 40k steps, lambda 0.6 reaches 0.47, lambda 0.8 1.00 (seeds 0 and 1).
+    :param td_lambda: lambda of the TD(lambda) targets (0: pymarl's 1-step double-Q targets). 0.8 spreads a
+        sparse success reward back along an episode in one update (docs/results.md, "TD(lambda)").
     :param sources: more source tasks, trained on besides ``env`` (rl-zoo passes ``env`` itself and
         the YAML lists the other sources here).
     :param _init_setup_model: whether to build the networks at creation.
@@ -80,6 +79,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
     ``verbose``, ``seed``, ``device``, ``n_threads``) are those of :class:`~sb3_mattar.mattar.base.TeamAlgorithm`.
     """
 
+    # long: one line per hyperparameter, as SB3's constructors; the body only stores them and sets up the tasks
     def __init__(
         self,
         policy: str | type[PINPolicy],

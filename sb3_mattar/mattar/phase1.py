@@ -109,6 +109,163 @@ def train_explainer(
     :param verbose: 1 prints how long the remaining updates will take, measured on the first ones.
     :return: the :class:`ExplainerHistory` (per-source training curves, validation losses).
     """
+    _check_training_inputs(
+        explainer, datasets, zs, n_updates, batch_size, lr, max_grad_norm, eval_data, eval_interval, patience
+    )
+    rng = np.random.default_rng(seed)
+    groups = _layout_groups(datasets, zs, explainer.own_state_flag.device)
+    optimizer = th.optim.Adam(explainer.parameters(), lr=lr)
+    history = ExplainerHistory(train={k: [] for k in datasets})
+    stop = _EarlyStop(patience, min_delta)
+    explainer.train()
+    bar = _progress(n_updates, progress_bar, "phase 1: explainer updates")
+    start = time.perf_counter()
+    try:
+        for update in range(1, n_updates + 1):
+            losses, total = _one_update(
+                explainer, optimizer, groups, datasets, batch_size, rng, (lambda1, lambda2), max_grad_norm, update
+            )
+            for k, value in losses.items():
+                history.train[k].append(value.item())
+            if verbose >= 1 and update == min(_TIMED_UPDATES, n_updates) < n_updates:
+                _print_estimate(time.perf_counter() - start, update, n_updates, min_delta if patience else None)
+            if logger is not None and (update % log_interval == 0 or update == n_updates):
+                recent = {k: float(np.mean(curve[-log_interval:])) for k, curve in history.train.items()}
+                _log_losses(logger, "repr/loss", recent, update)
+            if eval_data and (update % eval_interval == 0 or update == n_updates):
+                val = {k: prediction_error(explainer, eval_data[k], zs[k], lambda1, lambda2, seed=seed) for k in datasets}
+                explainer.train()
+                if _validated(history, stop, val, update, n_updates, logger, verbose, eval_interval):
+                    break
+            _show(bar, update, total, history)
+    finally:
+        if bar is not None:
+            bar.close()
+        explainer.eval()
+    history.seconds = time.perf_counter() - start
+    return history
+
+
+def _validated(
+    history: ExplainerHistory,
+    stop: _EarlyStop,
+    val: dict[str, float],
+    update: int,
+    n_updates: int,
+    logger: Logger | None,
+    verbose: int,
+    eval_interval: int,
+) -> bool:
+    """Record a validation measurement; True when training stops early on it."""
+    history.validation.append((update, val))
+    if logger is not None:
+        _log_losses(logger, "repr/val_loss", val, update)
+    if not (stop.converged(sum(val.values())) and update < n_updates):
+        return False
+    history.stopped_early = True
+    if verbose >= 1:
+        window = stop.patience * eval_interval
+        print(
+            f"Phase 1: validation loss converged (no {stop.min_delta:.0%} improvement in {window} updates): "
+            f"stopped after {update} of {n_updates} updates"
+        )
+    return True
+
+
+def _layout_groups(
+    datasets: Mapping[str, TransitionData], zs: Mapping[str, np.ndarray], device: th.device
+) -> list[tuple[EntityLayout, list[str], th.Tensor]]:
+    """``(layout, source ids, their z [T, m])`` per layout: sources of one layout (e.g. the Navigation goals)
+    go through the model in one pass."""
+    by_layout: dict[EntityLayout, list[str]] = {}
+    for k, data in datasets.items():
+        by_layout.setdefault(data.layout, []).append(k)
+    return [(lay, ks, th.as_tensor(np.stack([zs[k] for k in ks]), device=device).float()) for lay, ks in by_layout.items()]
+
+
+def _show(bar: Any, update: int, total: th.Tensor, history: ExplainerHistory) -> None:
+    if bar is None:
+        return
+    bar.update(1)
+    if update % 10 == 0:
+        last_val = f", val {sum(history.validation[-1][1].values()):.4g}" if history.validation else ""
+        bar.set_postfix_str(f"loss {total.item():.4g}{last_val}")
+
+
+def _one_update(
+    explainer: RepresentationExplainer,
+    optimizer: th.optim.Optimizer,
+    groups: list[tuple[EntityLayout, list[str], th.Tensor]],
+    datasets: Mapping[str, TransitionData],
+    batch_size: int,
+    rng: np.random.Generator,
+    lambdas: tuple[float, float],
+    max_grad_norm: float,
+    update: int,
+) -> tuple[dict[str, th.Tensor], th.Tensor]:
+    """One explainer update: a batch of every source, the sum of their losses J_i; each source's loss and the sum."""
+    device = explainer.own_state_flag.device
+    losses = {}
+    for layout, names, z in groups:
+        batch = stack_batches([datasets[k].sample(batch_size, rng, device) for k in names])
+        per_task = explainer.loss(batch, z, *lambdas, reduce=False, layout=layout).mean(-1)
+        losses.update(zip(names, per_task, strict=True))
+    total = th.stack(list(losses.values())).sum()
+    if not bool(th.isfinite(total)):
+        bad = {k: float(v) for k, v in losses.items() if not th.isfinite(v)}
+        check_finite_loss(float(total.detach()), "the representation explainer's loss", f"at phase-1 update {update} ({bad})")
+    optimizer.zero_grad()
+    total.backward()
+    th.nn.utils.clip_grad_norm_(explainer.parameters(), max_grad_norm)
+    optimizer.step()
+    return losses, total
+
+
+class _EarlyStop:
+    """Counts validation losses in a row that miss a ``min_delta`` relative gain on the best one."""
+
+    def __init__(self, patience: int | None, min_delta: float) -> None:
+        self.patience, self.min_delta = patience, min_delta
+        self.best: float | None = None
+        self.waited = 0
+
+    def converged(self, loss: float) -> bool:
+        if self.best is None or loss < self.best * (1.0 - self.min_delta):
+            self.best, self.waited = loss, 0
+        else:
+            self.waited += 1
+        return self.patience is not None and self.waited >= self.patience
+
+
+def _log_losses(logger: Logger, key: str, losses: Mapping[str, float], update: int) -> None:
+    """``key`` (the sum over sources) and ``key_<source id>`` at phase-1 update ``update``."""
+    logger.record(key, sum(losses.values()))
+    for k, value in losses.items():
+        logger.record(f"{key}_{k}", value)
+    if key == "repr/loss":
+        logger.record("repr/updates", update)
+    logger.dump(step=update)
+
+
+def _print_estimate(elapsed: float, update: int, n_updates: int, min_delta: float | None) -> None:
+    per_update = elapsed / update
+    rest = _duration(per_update * (n_updates - update))
+    early = f" (fewer once the validation loss stops improving by {min_delta:.0%})" if min_delta is not None else ""
+    print(f"Phase 1: {per_update:.2f} s per explainer update: at most {rest} more for {n_updates - update} updates{early}")
+
+
+def _check_training_inputs(
+    explainer: RepresentationExplainer,
+    datasets: Mapping[str, TransitionData],
+    zs: Mapping[str, np.ndarray],
+    n_updates: int,
+    batch_size: int,
+    lr: float,
+    max_grad_norm: float,
+    eval_data: Mapping[str, TransitionData] | None,
+    eval_interval: int,
+    patience: int | None,
+) -> None:
     _check_sources(explainer, datasets, zs)
     check_int(n_updates, "n_updates", low=0, what="explainer training steps")
     check_int(batch_size, "batch_size", low=1, what="transitions per task per step")
@@ -123,85 +280,6 @@ def train_explainer(
         missing = set(datasets) - set(eval_data)
         if missing:
             raise KeyError(f"eval_data has no validation transitions for {sorted(missing)}")
-    device = explainer.own_state_flag.device
-    rng = np.random.default_rng(seed)
-    # tasks with the same layout (e.g. the Navigation goals) go through the model in one pass
-    by_layout: dict[EntityLayout, list[str]] = {}
-    for k, data in datasets.items():
-        by_layout.setdefault(data.layout, []).append(k)
-    z_group = {lay: th.as_tensor(np.stack([zs[k] for k in ks]), device=device).float() for lay, ks in by_layout.items()}
-    optimizer = th.optim.Adam(explainer.parameters(), lr=lr)
-    history = ExplainerHistory(train={k: [] for k in datasets})
-    curves = history.train
-    best: float | None = None
-    waited = 0
-    explainer.train()
-    bar = _progress(n_updates, progress_bar, "phase 1: explainer updates")
-    start = time.perf_counter()
-    try:
-        for update in range(1, n_updates + 1):
-            losses = {}
-            for lay, names in by_layout.items():
-                batch = stack_batches([datasets[k].sample(batch_size, rng, device) for k in names])
-                per_task = explainer.loss(batch, z_group[lay], lambda1, lambda2, reduce=False, layout=lay).mean(-1)
-                losses.update(zip(names, per_task, strict=True))
-            total = th.stack(list(losses.values())).sum()
-            if not bool(th.isfinite(total)):
-                bad = {k: float(v) for k, v in losses.items() if not th.isfinite(v)}
-                check_finite_loss(float(total), "the representation explainer's loss", f"at phase-1 update {update} ({bad})")
-            optimizer.zero_grad()
-            total.backward()
-            th.nn.utils.clip_grad_norm_(explainer.parameters(), max_grad_norm)
-            optimizer.step()
-            for k, value in losses.items():
-                curves[k].append(value.item())
-            if verbose >= 1 and update == min(_TIMED_UPDATES, n_updates) < n_updates:
-                per_update = (time.perf_counter() - start) / update
-                rest = _duration(per_update * (n_updates - update))
-                print(
-                    f"Phase 1: {per_update:.2f} s per explainer update: at most {rest} more for {n_updates - update} updates"
-                    + (f" (fewer once the validation loss stops improving by {min_delta:.0%})" if patience else "")
-                )
-            if logger is not None and (update % log_interval == 0 or update == n_updates):
-                recent = {k: float(np.mean(curve[-log_interval:])) for k, curve in curves.items()}
-                logger.record("repr/loss", sum(recent.values()))
-                for k, value in recent.items():
-                    logger.record(f"repr/loss_{k}", value)
-                logger.record("repr/updates", update)
-                logger.dump(step=update)
-            if eval_data and (update % eval_interval == 0 or update == n_updates):
-                val = {k: prediction_error(explainer, eval_data[k], zs[k], lambda1, lambda2, seed=seed) for k in datasets}
-                explainer.train()
-                history.validation.append((update, val))
-                if logger is not None:
-                    logger.record("repr/val_loss", sum(val.values()))
-                    for k, value in val.items():
-                        logger.record(f"repr/val_loss_{k}", value)
-                    logger.dump(step=update)
-                if best is None or sum(val.values()) < best * (1.0 - min_delta):
-                    best, waited = sum(val.values()), 0
-                else:
-                    waited += 1
-                if patience is not None and waited >= patience and update < n_updates:
-                    history.stopped_early = True
-                    if verbose >= 1:
-                        window = patience * eval_interval
-                        print(
-                            f"Phase 1: validation loss converged (no {min_delta:.0%} improvement in {window} updates): "
-                            f"stopped after {update} of {n_updates} updates"
-                        )
-                    break
-            if bar is not None:
-                bar.update(1)
-                if update % 10 == 0:
-                    last_val = f", val {sum(history.validation[-1][1].values()):.4g}" if history.validation else ""
-                    bar.set_postfix_str(f"loss {total.item():.4g}{last_val}")
-    finally:
-        if bar is not None:
-            bar.close()
-        explainer.eval()
-    history.seconds = time.perf_counter() - start
-    return history
 
 
 # updates timed before the estimate of the rest is printed

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -13,6 +14,7 @@ from sb3_mattar.common.validation import (
     check_number,
 )
 from sb3_mattar.mattar.explainer import RepresentationExplainer, prediction_error
+from sb3_mattar.mattar.losses import transfer_objective
 from sb3_mattar.mattar.task_rep import TaskRepresentation
 from sb3_mattar.mattar.transitions import TransitionData, _progress
 
@@ -87,53 +89,23 @@ def infer_task_representation(
     :param eval_size: transitions (at most) used to measure each source error and each source's own fit.
     :return: the inferred :class:`TaskRepresentation`.
     """
-    if not isinstance(data, TransitionData):
-        raise TypeError(f"data must be a TransitionData, got {type(data).__name__}")
-    if not source_zs:
-        raise ValueError("need at least one source task representation")
-    check_int(n_updates, "n_updates", low=1, what="optimisation steps on mu")
-    check_int(batch_size, "batch_size", low=1)
-    check_int(eval_size, "eval_size", low=1)
-    check_number(lr, "lr", low=0.0, low_open=True)
-    for name, value in (("lambda_h", lambda_h), ("lambda1", lambda1), ("lambda2", lambda2), ("lambda_loc", lambda_loc)):
-        check_number(value, name)
-    explainer.check_layout(data.layout, name=f"task {task_id or data.task_id!r}")
-    device = explainer.own_state_flag.device
+    _check_inputs(data, source_zs, n_updates, batch_size, eval_size, lr, (lambda_h, lambda1, lambda2, lambda_loc))
+    task_id = task_id or data.task_id
+    explainer.check_layout(data.layout, name=f"task {task_id!r}")
     names = list(source_zs)
-    z_src = th.as_tensor(np.stack([np.asarray(source_zs[k], np.float32) for k in names]), device=device)
+    z_src = th.as_tensor(
+        np.stack([np.asarray(source_zs[k], np.float32) for k in names]), device=explainer.own_state_flag.device
+    )
     if z_src.shape[1] != explainer.task_rep_dim:
         raise ValueError(f"source representations have dimension {z_src.shape[1]}, expected {explainer.task_rep_dim}")
-    rng = np.random.default_rng(seed)
-    w = th.zeros(len(names), device=device, requires_grad=True)
-    optimizer = th.optim.Adam([w], lr=lr)
     requires_grad = [p.requires_grad for p in explainer.parameters()]
     explainer.requires_grad_(False)  # freeze theta
     explainer.eval()
-    own_fit = _own_fits(explainer, data, z_src, lambda1, lambda2, eval_size, seed) if lambda_loc else th.zeros_like(w)
-    curve = []
     bar = _progress(n_updates, progress_bar, "transfer: inferring mu")
     try:
-        for _ in range(n_updates):
-            mu = th.softmax(w, dim=0)
-            entropy = -(mu * th.log(mu.clamp(min=1e-12))).sum()
-            loss = explainer.loss(data.sample(batch_size, rng, device), mu @ z_src, lambda1, lambda2, layout=data.layout)
-            objective = loss + lambda_h * entropy + lambda_loc * (mu @ own_fit)
-            value = objective.item()
-            check_finite_loss(
-                value,
-                "the task-representation objective",
-                f"at inference step {len(curve) + 1} of task {task_id or data.task_id!r} (prediction loss {loss.item()}, "
-                f"entropy {entropy.item()}, lambda_h {lambda_h}, lambda_loc {lambda_loc}); mu was not updated",
-            )
-            optimizer.zero_grad()
-            objective.backward()
-            optimizer.step()
-            curve.append(value)
-            if bar is not None:
-                bar.update(1)
-                if len(curve) % 10 == 0:
-                    top = int(mu.argmax())
-                    bar.set_postfix_str(f"objective {curve[-1]:.4g}, largest mu {mu[top].item():.2f} on {names[top]}")
+        own_fit = _own_fits(explainer, data, z_src, lambda1, lambda2, eval_size, seed) if lambda_loc else None
+        weights = {"lambda_h": lambda_h, "lambda_loc": lambda_loc, "lambda1": lambda1, "lambda2": lambda2}
+        w, curve = _fit_mu(explainer, data, z_src, own_fit, weights, n_updates, lr, batch_size, seed, task_id, bar, names)
     finally:
         for p, flag in zip(explainer.parameters(), requires_grad, strict=True):
             p.requires_grad_(flag)
@@ -146,12 +118,77 @@ def infer_task_representation(
     if source_data is not None:
         errors = {k: prediction_error(explainer, d, z, lambda1, lambda2, eval_size, seed) for k, d in source_data.items()}
     return TaskRepresentation(
-        task_id=task_id or data.task_id,
+        task_id=task_id,
         weights={k: float(m) for k, m in zip(names, mu.tolist(), strict=True)},
         z=z.cpu().numpy().astype(np.float32),
         loss_curve=curve,
         source_errors=errors,
     )
+
+
+def _fit_mu(
+    explainer: RepresentationExplainer,
+    data: TransitionData,
+    z_src: th.Tensor,
+    own_fit: th.Tensor | None,
+    weights: dict[str, float],
+    n_updates: int,
+    lr: float,
+    batch_size: int,
+    seed: int | None,
+    task_id: str,
+    bar: Any,
+    names: list[str],
+) -> tuple[th.Tensor, list[float]]:
+    """Adam on mu's logits w (from zeros: a uniform mu); the logits and the objective at every step."""
+    rng = np.random.default_rng(seed)
+    w = th.zeros(len(z_src), device=z_src.device, requires_grad=True)
+    optimizer = th.optim.Adam([w], lr=lr)
+    own_fit = th.zeros_like(w) if own_fit is None else own_fit
+    curve: list[float] = []
+    for _ in range(n_updates):
+        mu = th.softmax(w, dim=0)
+        batch = data.sample(batch_size, rng, z_src.device)
+        loss = explainer.loss(batch, mu @ z_src, weights["lambda1"], weights["lambda2"], layout=data.layout)
+        objective, entropy = transfer_objective(loss, mu, own_fit, weights["lambda_h"], weights["lambda_loc"])
+        value = objective.item()
+        check_finite_loss(
+            value,
+            "the task-representation objective",
+            f"at inference step {len(curve) + 1} of task {task_id!r} (prediction loss {loss.item()}, entropy "
+            f"{entropy.item()}, lambda_h {weights['lambda_h']}, lambda_loc {weights['lambda_loc']}); mu was not updated",
+        )
+        optimizer.zero_grad()
+        objective.backward()
+        optimizer.step()
+        curve.append(value)
+        if bar is not None:
+            bar.update(1)
+            if len(curve) % 10 == 0:
+                top = int(mu.argmax())
+                bar.set_postfix_str(f"objective {curve[-1]:.4g}, largest mu {mu[top].item():.2f} on {names[top]}")
+    return w, curve
+
+
+def _check_inputs(
+    data: Any,
+    source_zs: Mapping[str, np.ndarray],
+    n_updates: int,
+    batch_size: int,
+    eval_size: int,
+    lr: float,
+    lambdas: tuple[float, float, float, float],
+) -> None:
+    if not isinstance(data, TransitionData):
+        raise TypeError(f"data must be a TransitionData, got {type(data).__name__}")
+    if not source_zs:
+        raise ValueError("need at least one source task representation")
+    check_int(n_updates, "n_updates", low=1, what="optimisation steps on mu")
+    check_int(batch_size, "batch_size", low=1)
+    check_int(eval_size, "eval_size", low=1)
+    check_number(lr, "lr", low=0.0, low_open=True)
+    for name, value in zip(("lambda_h", "lambda1", "lambda2", "lambda_loc"), lambdas, strict=True):
+        check_number(value, name)
 
 
 def _own_fits(

@@ -18,6 +18,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout
+from sb3_mattar.common.tasks import get_layout, task_id_of
 from sb3_mattar.common.team_env import TaskContractError
 from sb3_mattar.common.validation import (
     NonFiniteError,
@@ -27,7 +28,6 @@ from sb3_mattar.common.validation import (
     first_bad,
     mask_values_ok,
 )
-from sb3_mattar.common.vec_env import get_layout
 
 TensorDict = dict[str, th.Tensor]
 
@@ -174,7 +174,7 @@ def collect_random_transitions(
     if n_steps < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     layout = get_layout(vec_env)
-    task_id = task_id or _env_id(vec_env)
+    task_id = task_id or task_id_of(vec_env, vec_env, default="task")
     n_envs = vec_env.num_envs
     n_iters = math.ceil(n_steps / n_envs)
     size = n_iters * n_envs
@@ -234,18 +234,6 @@ def _check_collected(buf: dict[str, np.ndarray], n_envs: int, task_id: str) -> N
     row, agent = (int(i) for i in np.argwhere(bad)[0])
     where = f"task {task_id!r}: action_mask at random-policy collection step {row // n_envs + 1} (env copy {row % n_envs})"
     check_mask(mask[row], where, batched=False, exc=TaskContractError)
-
-
-def _env_id(vec_env: VecEnv) -> str:
-    for attr in ("task_id", "spec"):
-        try:
-            value = vec_env.get_attr(attr, indices=[0])[0]
-        except AttributeError:
-            continue
-        value = getattr(value, "id", value)
-        if isinstance(value, str):
-            return value
-    return "task"
 
 
 def _progress(total: int, enabled: bool, desc: str) -> Any:

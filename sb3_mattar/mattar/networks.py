@@ -1,0 +1,372 @@
+"""The population-invariant networks of :class:`~sb3_mattar.mattar.policies.PINPolicy` (docs/design.md).
+
+Two networks (the policy keeps a target copy of each):
+
+- :class:`AgentNetwork`, shared by all agents. Own token -> query, other entity tokens -> keys and
+  values, ``h = softmax(q K^T / sqrt(d_k)) V``; ``[own embedding, h, z]`` into a GRU; basic-action Q
+  values from ``[GRU output, z]``; the Q value of "act on target j" from
+  ``[target token embedding, GRU output, z]``, so the number of actions follows the number of targets.
+- :class:`AttentionMixer`, monotonic (QMIX). Self-attention over the state's entity tokens pooled to
+  ``h_state``; hypernetworks from ``[h_state, z, agent i's state token]`` give agent i's non-negative
+  first-layer weights; ``[h_state, z]`` give the bias, the final weights and V(s). A layout without
+  per-agent state tokens falls back to the standard QMIX hypernetworks of the flat state.
+
+Every module reads tokens by entity *type*, so one set of weights serves every team size of a
+family. The networks work on whole sequences ``[B, T, n_agents, ...]`` at once: the GRU input does
+not depend on earlier outputs, so attention and heads are batched over all timesteps and the GRU
+runs as one ``nn.GRU`` call. Acting uses the same modules with ``T = 1``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch as th
+from torch import nn
+
+from sb3_mattar.common.layout import EntityGroup, EntityLayout
+
+# the logit of a masked entry (an absent entity, an unavailable action): a large negative number, not -inf,
+# so softmax and argmax stay free of NaN when nothing is available
+MASKED_LOGIT = -1e9
+
+
+def module_key(name: str) -> str:
+    """An entity group or token type name as an ``nn.ModuleDict`` key (which may hold no ``.``)."""
+    return name.replace(".", "_").replace(":", "__")
+
+
+class CondLinear(nn.Module):
+    """``Linear(concat(x_1, ..., x_k))`` computed as ``sum_i W_i x_i + b``.
+
+    The same function as concatenating, but each part is projected at its own size and the sum
+    broadcasts, so a part that is constant over time or agents (z per sequence, h_state per step)
+    is projected once instead of once per row. A part may be None (skipped, e.g. no z).
+
+    :param in_dims: sizes of the parts (0 for a part that is never given).
+    :param out_dim: output size.
+    """
+
+    def __init__(self, in_dims: list[int], out_dim: int) -> None:
+        super().__init__()
+        # the first part carries the bias; a size-0 part is a placeholder
+        self.parts = nn.ModuleList(
+            [nn.Linear(d, out_dim, bias=(i == 0)) if d else nn.Identity() for i, d in enumerate(in_dims)]
+        )
+        self.in_dims = in_dims
+
+    def forward(self, *xs: th.Tensor | None) -> th.Tensor:
+        out = None
+        for layer, dim, x in zip(self.parts, self.in_dims, xs, strict=True):
+            if dim and x is not None:
+                out = layer(x) if out is None else out + layer(x)
+        return out
+
+
+class CondMLP(nn.Module):
+    """Two-layer MLP on concatenated parts: ``Linear(ReLU(CondLinear(parts)))``."""
+
+    def __init__(self, in_dims: list[int], hidden: int, out_dim: int) -> None:
+        super().__init__()
+        self.inp = CondLinear(in_dims, hidden)
+        self.out = nn.Linear(hidden, out_dim)
+
+    def forward(self, *xs: th.Tensor | None) -> th.Tensor:
+        return self.out(th.relu(self.inp(*xs)))
+
+
+def _present(tokens: th.Tensor) -> th.Tensor:
+    """An entity is absent when its token is all zeros (DESIGN.md section 2)."""
+    return tokens.abs().sum(-1) > 0
+
+
+def _softmax(x: th.Tensor) -> th.Tensor:
+    """Softmax over the last axis, written out: ``th.softmax`` over a handful of entities is ~4x slower on CPU.
+
+    The max is a constant shift (it cancels in the ratio), so it needs no gradient.
+    """
+    e = (x - x.detach().amax(-1, keepdim=True)).exp()
+    return e / e.sum(-1, keepdim=True)
+
+
+def _contiguous_split(parts: tuple) -> tuple:
+    """Make the slices of ``layout.split_obs`` / ``split_state`` contiguous (tensors and dicts of tensors).
+
+    ``nn.Linear`` on a strided slice ``[B, T, N, w]`` cannot fold the leading axes into one matrix
+    product and falls back to a batched product with the weight expanded per row: several times slower
+    than copying the (small) token arrays once. The same holds for an expanded z (stride 0).
+    """
+    return tuple({k: v.contiguous() for k, v in p.items()} if isinstance(p, dict) else p.contiguous() for p in parts)
+
+
+class EntityEmbedding(nn.Module):
+    """Per-type entity embeddings ``e_j = ReLU(W^g x_j + b^g)`` for every token ``x_j`` of type ``g``.
+
+    The input layer of the paper's MLP_K / MLP_V (Section 2.2): keys and values are read from these
+    embeddings, not from the raw tokens. On raw tokens an attention score is linear in a relative
+    offset, so it can prefer "the most eastward landmark" but never "the nearest"; after a ReLU
+    layer per type it can (``tests/test_policies.py`` has the supervised probe).
+
+    :param groups: the entity groups (names and widths; counts come from each task).
+    :param embed_dim: embedding size.
+    """
+
+    def __init__(self, groups: tuple[EntityGroup, ...], embed_dim: int) -> None:
+        super().__init__()
+        self.embed = nn.ModuleDict({module_key(g.name): nn.Linear(g.width, embed_dim) for g in groups})
+
+    def forward(self, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> tuple[th.Tensor, th.Tensor]:
+        """``{type: [..., N_g, w_g]}`` -> ``(embeddings [..., N, E], present [..., N])``, types in ``groups`` order."""
+        emb = th.relu(th.cat([self.embed[module_key(g.name)](tokens[g.name]) for g in groups], dim=-2))
+        present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1)
+        return emb, present
+
+
+def _group_slice(groups: tuple[EntityGroup, ...], name: str) -> slice:
+    """Where group ``name``'s tokens sit among the concatenated tokens of ``groups``."""
+    start = 0
+    for g in groups:
+        if g.name == name:
+            return slice(start, start + g.count)
+        start += g.count
+    raise KeyError(name)
+
+
+class EntityAttention(nn.Module):
+    """Multi-head scaled dot-product attention from query vectors over embedded entities.
+
+    Head h: ``q_h = W_q^h x + b_q^h``, ``K_hj = W_k^h e_j``, ``V_hj = W_v^h e_j + b_v^h`` and
+    ``out_h = softmax(q_h K_h^T / sqrt(d_h)) V_h``; the output is ``[out_1, ..., out_H]``. (A key bias
+    would add ``q_h . b_k^h`` to every score of a query alike and cancel in the softmax: there is none.)
+
+    Computed folded, the same function with fewer wide products: the query goes straight into
+    embedding space, ``qk_h = W_k^h^T q_h / sqrt(d_h)`` (:meth:`query_key_map`), so the scores are one
+    product with the embeddings and no key is ever formed; and since ``sum_j a_hj V_hj =
+    W_v^h (sum_j a_hj e_j) + b_v^h sum_j a_hj``, values are applied to the pooled embeddings once per
+    query (:meth:`outputs`), or folded into the next linear layer (:meth:`folded_output`). Absent
+    (all-zero) tokens get no weight; with none present a head's output is zero.
+
+    :param query_dim: size of the vectors the queries are made from.
+    :param embed_dim: size of the entity embeddings.
+    :param attn_dim: size of queries and keys, over all heads.
+    :param n_heads: number of heads (divides ``attn_dim`` and ``value_dim``).
+    :param value_dim: size of the output, over all heads.
+    """
+
+    def __init__(self, query_dim: int, embed_dim: int, attn_dim: int, n_heads: int, value_dim: int) -> None:
+        super().__init__()
+        if attn_dim % n_heads or value_dim % n_heads:
+            raise ValueError(f"n_heads={n_heads} must divide attn_dim={attn_dim} and value_dim={value_dim}")
+        self.n_heads, self.embed_dim = n_heads, embed_dim
+        self.head_dim, self.value_head_dim = attn_dim // n_heads, value_dim // n_heads
+        self.query = nn.Linear(query_dim, attn_dim)
+        self.key = nn.Linear(embed_dim, attn_dim, bias=False)
+        self.value = nn.Linear(embed_dim, value_dim)
+
+    def query_key_map(self) -> tuple[th.Tensor, th.Tensor]:
+        """``(W [H * E, query_dim], b [H * E])`` with ``linear(x, W, b)`` = every head's ``W_k^h^T q_h / sqrt(d_h)``."""
+        h, d, e = self.n_heads, self.head_dim, self.embed_dim
+        w_q = self.query.weight.view(h, d, -1)
+        w_k = self.key.weight.view(h, d, e) / math.sqrt(d)
+        weight = th.einsum("hde,hdq->heq", w_k, w_q).reshape(h * e, -1)
+        bias = th.einsum("hde,hd->he", w_k, self.query.bias.view(h, d)).reshape(h * e)
+        return weight, bias
+
+    def weights(self, qk: th.Tensor, emb: th.Tensor, present: th.Tensor) -> th.Tensor:
+        """Attention weights ``[..., R, N]`` of query rows ``qk [..., R, E]`` (from :meth:`query_key_map`) over
+        ``emb [..., N, E]`` (``present [..., N]``); zero for absent tokens."""
+        scores = qk @ emb.transpose(-1, -2)
+        present = present.unsqueeze(-2)
+        return _softmax(scores.masked_fill(~present, MASKED_LOGIT)) * present
+
+    def value_maps(self) -> tuple[th.Tensor, th.Tensor]:
+        """``(W_v [H, d_v, E], b_v [H, d_v])``, the value map of each head."""
+        h = self.n_heads
+        return self.value.weight.view(h, self.value_head_dim, -1), self.value.bias.view(h, self.value_head_dim)
+
+    def outputs(self, pooled: th.Tensor, mass: th.Tensor) -> th.Tensor:
+        """The attention output ``[..., value_dim]`` from each head's pooled embeddings ``sum_j a_hj e_j``
+        ``[..., H, E]`` and weight mass ``sum_j a_hj`` ``[..., H]`` (1, or 0 when nothing is present)."""
+        w_v, b_v = self.value_maps()
+        out = th.einsum("...he,hve->...hv", pooled, w_v) + mass.unsqueeze(-1) * b_v
+        return out.flatten(-2)
+
+    def folded_output(self, weight: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """A linear layer ``weight [out, value_dim]`` applied to :meth:`outputs`, folded into the value maps:
+        ``(M [out, H * E], c [out, H])`` with ``weight @ outputs(p, s) = linear(p.flatten(-2), M) + linear(s, c)``."""
+        w_v, b_v = self.value_maps()
+        w = weight.view(weight.shape[0], self.n_heads, self.value_head_dim)
+        return th.einsum("ohv,hve->ohe", w, w_v).flatten(1), th.einsum("ohv,hv->oh", w, b_v)
+
+
+class AgentNetwork(nn.Module):
+    """The agent Q-network shared by all agents (paper Figure 2c).
+
+    The own token (with the global features) and every other entity token are embedded by an MLP
+    of their type; the own embedding queries the others' (:class:`EntityAttention`). ``[own
+    embedding, h, z]`` goes through a linear layer + ReLU (as pymarl's RNN agent) into the GRU; the
+    heads read ``[GRU output, z]`` (basic actions) and ``[target embedding, GRU output, z]`` (one Q
+    value per target token).
+
+    :param layout: layout of one task of the family (token widths, action structure).
+    :param z_dim: task representation size, 0 for no z input.
+    :param embed_dim: entity embedding size (and the attention's value size).
+    :param hidden_dim: GRU hidden size.
+    :param attn_dim: query / key size of the attention, over all heads.
+    :param n_heads: attention heads.
+    """
+
+    def __init__(
+        self,
+        layout: EntityLayout,
+        z_dim: int,
+        embed_dim: int = 64,
+        hidden_dim: int = 64,
+        attn_dim: int = 64,
+        n_heads: int = 1,
+    ) -> None:
+        super().__init__()
+        self.z_dim, self.hidden_dim, self.n_heads = z_dim, hidden_dim, n_heads
+        self.own = nn.Sequential(nn.Linear(layout.own_width + layout.obs_global, embed_dim), nn.ReLU())
+        self.has_entities = len(layout.obs_groups) > 0
+        if self.has_entities:
+            self.entities = EntityEmbedding(layout.obs_groups, embed_dim)
+            self.attention = EntityAttention(embed_dim, embed_dim, attn_dim, n_heads, embed_dim)
+        self.gru_in = CondLinear([embed_dim, embed_dim, z_dim], hidden_dim)
+        self.gru = nn.GRU(hidden_dim, hidden_dim)
+        self.basic_head = CondMLP([hidden_dim, z_dim], hidden_dim, layout.n_basic_actions)
+        self.target_group = layout.target_group
+        if self.target_group is not None:
+            # a target's Q reads the target's entity embedding (the same MLP of its type)
+            self.target_head = CondMLP([embed_dim, hidden_dim, z_dim], hidden_dim, 1)
+
+    def initial_state(self, n: int) -> th.Tensor:
+        """GRU state of ``n`` agents at the start of an episode: ``[1, n, hidden_dim]``."""
+        return th.zeros(1, n, self.hidden_dim, device=self.gru.weight_hh_l0.device)
+
+    def forward(
+        self, obs: th.Tensor, layout: EntityLayout, z: th.Tensor | None, hidden: th.Tensor | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Q values of every action for a batch of sequences.
+
+        :param obs: ``[B, T, n_agents, obs_dim]``.
+        :param layout: the task's layout (how to split ``obs``).
+        :param z: ``[B, z_dim]`` task representation per sequence, or None without z.
+        :param hidden: GRU state ``[1, B * n_agents, hidden_dim]`` (zeros when None).
+        :return: ``(q [B, T, n_agents, n_actions], hidden [1, B * n_agents, hidden_dim])``
+        """
+        b, t, n, _ = obs.shape
+        own, groups, glob = _contiguous_split(layout.split_obs(obs))
+        z = z.contiguous() if z is not None else None
+        e_own = self.own(th.cat([own, glob], dim=-1) if layout.obs_global else own)
+        z_seq = z[:, None, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T and agents
+        x = self.gru_in.parts[0](e_own)
+        emb = None
+        if self.has_entities:
+            emb, present = self.entities(groups, layout.obs_groups)  # [B, T, n, N, E]
+            qk = nn.functional.linear(e_own, *self.attention.query_key_map()).view(b, t, n, self.n_heads, -1)
+            weights = self.attention.weights(qk, emb, present)  # [B, T, n, H, N]
+            # h feeds only gru_in: its value maps fold into gru_in's weight (one product at E per head)
+            w_h, c_h = self.attention.folded_output(self.gru_in.parts[1].weight)
+            x = x + nn.functional.linear((weights @ emb).flatten(-2), w_h) + nn.functional.linear(weights.sum(-1), c_h)
+        if z_seq is not None:
+            x = x + self.gru_in.parts[2](z_seq)
+        x = th.relu(x)
+        # one nn.GRU call over the whole sequence, time-major (nn.GRU's own layout: no transposes inside):
+        # [B, T, n, H] -> [T, B * n, H]; the output goes back as a view [B, T, n, H]
+        x = x.transpose(0, 1).reshape(t, b * n, self.hidden_dim)
+        out, hidden = self.gru(x, hidden)
+        g = out.view(t, b, n, self.hidden_dim).transpose(0, 1)
+        q = self.basic_head(g, z_seq)
+        if self.target_group is not None and layout.n_targets > 0:
+            e_tgt = emb[..., _group_slice(layout.obs_groups, self.target_group), :]
+            z_tgt = z_seq.unsqueeze(-2) if z_seq is not None else None
+            q_tgt = self.target_head(e_tgt, g.unsqueeze(-2), z_tgt).squeeze(-1)
+            q = th.cat([q, q_tgt], dim=-1)
+        return q, hidden
+
+
+class AttentionMixer(nn.Module):
+    """Monotonic mixer whose hypernetworks read attention-pooled state entity tokens (paper Figure 2a).
+
+    Every state token is embedded by an MLP of its type; self-attention over the embeddings, averaged
+    over the present tokens, gives ``h_state``; agent i's first-layer weights come from ``[h_state, z,
+    agent i's embedding]``.
+
+    :param layout: layout of one task of the family.
+    :param z_dim: task representation size, 0 for no z input.
+    :param embed_dim: mixing hidden size (QMIX's ``mixing_embed_dim``).
+    :param hypernet_dim: hidden size of the hypernetworks, the state embeddings and the state attention.
+    :param attn_dim: query / key size of the state attention, over all heads.
+    :param n_heads: attention heads.
+    """
+
+    def __init__(
+        self,
+        layout: EntityLayout,
+        z_dim: int,
+        embed_dim: int = 32,
+        hypernet_dim: int = 64,
+        attn_dim: int = 64,
+        n_heads: int = 1,
+    ) -> None:
+        super().__init__()
+        self.z_dim, self.embed_dim, self.n_heads = z_dim, embed_dim, n_heads
+        self.flat = layout.agent_state_group is None
+        if self.flat:
+            # standard QMIX: hypernetworks of the flat state; tied to the team size of the layout
+            cond = [layout.state_dim, z_dim]
+            self.hyper_w1 = CondMLP(cond, hypernet_dim, layout.n_agents * embed_dim)
+        else:
+            self.agent_group = layout.agent_state_group
+            self.entities = EntityEmbedding(_state_tokens(layout), hypernet_dim)
+            self.attention = EntityAttention(hypernet_dim, hypernet_dim, attn_dim, n_heads, hypernet_dim)
+            cond = [hypernet_dim, z_dim]
+            # [h_state, z, agent i's state embedding] -> agent i's first-layer weights
+            self.hyper_w1 = CondMLP([*cond, hypernet_dim], hypernet_dim, embed_dim)
+        self.hyper_b1 = CondLinear(cond, embed_dim)
+        self.hyper_w2 = CondMLP(cond, hypernet_dim, embed_dim)
+        self.hyper_v = CondMLP(cond, embed_dim, 1)
+
+    def forward(self, agent_qs: th.Tensor, state: th.Tensor, layout: EntityLayout, z: th.Tensor | None) -> th.Tensor:
+        """Mix ``agent_qs [B, T, n]`` given ``state [B, T, S]`` into ``Q_tot [B, T]``."""
+        b, t, n = agent_qs.shape
+        z = z.contiguous() if z is not None else None
+        z_seq = z[:, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T
+        if self.flat:
+            cond = state
+            w1 = self.hyper_w1(cond, z_seq).abs().view(b, t, n, self.embed_dim)
+        else:
+            cond, e_agents = self._state_embedding(state, layout)
+            z_agents = z_seq.unsqueeze(-2) if z_seq is not None else None
+            w1 = self.hyper_w1(cond.unsqueeze(-2), z_agents, e_agents).abs()
+        hidden = nn.functional.elu((agent_qs.unsqueeze(-1) * w1).sum(-2) + self.hyper_b1(cond, z_seq))
+        w2 = self.hyper_w2(cond, z_seq).abs()
+        return (hidden * w2).sum(-1) + self.hyper_v(cond, z_seq).squeeze(-1)
+
+    def _state_embedding(self, state: th.Tensor, layout: EntityLayout) -> tuple[th.Tensor, th.Tensor]:
+        """``(h_state [B, T, d], agent state token embeddings [B, T, n, d])``."""
+        groups = _state_tokens(layout)
+        tokens, glob = _contiguous_split(layout.split_state(state))
+        if layout.state_global:
+            tokens = {**tokens, _GLOBAL: glob.unsqueeze(-2)}
+        emb, present = self.entities(tokens, groups)  # [B, T, N, d]
+        b, t, n_tokens, _ = emb.shape
+        qk = nn.functional.linear(emb, *self.attention.query_key_map())  # every token queries, every head
+        weights = self.attention.weights(qk.view(b, t, n_tokens * self.n_heads, -1), emb, present)
+        # the mean over present tokens of their attention outputs = one attention with the mean weights
+        row = present.to(weights.dtype)
+        row = (row / row.sum(-1, keepdim=True).clamp(min=1.0)).view(b, t, n_tokens, 1, 1)
+        mean_weights = (weights.view(b, t, n_tokens, self.n_heads, n_tokens) * row).sum(2)  # [B, T, H, N]
+        h_state = self.attention.outputs(mean_weights @ emb, mean_weights.sum(-1))
+        return h_state, emb[..., _group_slice(groups, self.agent_group), :]
+
+
+_GLOBAL = "_global"
+
+
+def _state_tokens(layout: EntityLayout) -> tuple[EntityGroup, ...]:
+    """The state's entity groups, with the global features (if any) as one more token."""
+    if layout.state_global:
+        return (*layout.state_groups, EntityGroup(_GLOBAL, 1, layout.state_global))
+    return layout.state_groups
