@@ -322,7 +322,9 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
     for run in runs.values():
         curve = run["figures"]["curve"]
         assert curve["steps"][0] == 0 and curve["steps"][-1] >= config["finetune_steps"]
-        assert all(0.0 <= x <= 1.0 for x in curve["success"][config["unseen"][0]])
+        # each point is a success rate over curve_episodes episodes: k / curve_episodes
+        n = config["curve_episodes"]
+        assert all(0.0 <= x <= 1.0 and (x * n) == round(x * n) for x in curve["success"][config["unseen"][0]])
     assert os.path.getsize(os.path.join(ft_out, "finetune_3.png")) > 1000
 
 

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import pytest
+
 from sb3_mattar import MATTAR
 
 
+@pytest.mark.slow
 def test_spread_2_learns():
     # tuned for a short CI run (the defaults are the paper's): faster epsilon decay, lr 1e-3,
     # batches of 16 episodes, target update every 100 episodes

@@ -144,10 +144,13 @@ def test_td_lambda_feeds_the_td_loss():
 def test_two_navigation_sources_and_evaluate():
     model = MATTAR("PINPolicy", ["mattar/Navigation-0-v0", "mattar/Navigation-4-v0"], **FAST)
     model.learn(200)
-    result = model.evaluate(["mattar/Navigation-0-v0", "mattar/Navigation-4-v0"], n_episodes=4)
+    result = model.evaluate(["mattar/Navigation-0-v0", "mattar/Navigation-4-v0"], n_episodes=4, seed=5)
     assert set(result["per_task"]) == {"mattar/Navigation-0-v0", "mattar/Navigation-4-v0"}
-    for r in result["per_task"].values():
-        assert r["n_episodes"] == 4 and 0.0 <= r["success_rate"] <= 1.0 and 1 <= r["mean_length"] <= 16
+    # a list is each task evaluated alone (task k with seed + k), and the means over the tasks
+    for k, (task_id, r) in enumerate(result["per_task"].items()):
+        alone = model.evaluate(task_id, n_episodes=4, seed=5 + k)
+        assert {**r, "task_id": task_id} == alone
+    assert result["success_rate"] == np.mean([r["success_rate"] for r in result["per_task"].values()])
     # the same observation shape fits both tasks: predict needs to be told which one
     obs = make_team_vec_env("mattar/Navigation-0-v0", n_envs=1).reset()
     model.current_task = None
@@ -185,7 +188,9 @@ def test_evaluate_policy_and_predict_single_observation():
     model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **FAST)
     eval_env = make_team_vec_env("mattar/Spread-2-v0", n_envs=2, seed=3)
     mean, std = evaluate_policy(model, eval_env, n_eval_episodes=4)
-    assert np.isfinite(mean) and std >= 0
+    # SB3's evaluation loop and ours play the same greedy episodes on the same seeds
+    ours = model.evaluate("mattar/Spread-2-v0", n_episodes=4, n_envs=2, seed=3)
+    assert mean == pytest.approx(ours["mean_return"]) and std == pytest.approx(ours["std_return"])
     single = MockTeamEnv(n_agents=2)
     model2 = MATTAR("PINPolicy", make_mock_vec_env(1, n_agents=2), **FAST)
     obs, _ = single.reset(seed=0)

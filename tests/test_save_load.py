@@ -31,8 +31,13 @@ def test_parameters_and_registry_round_trip(trained):
     model, path = trained
     loaded = MATTAR.load(path)
     assert state_dicts_equal(model.policy.state_dict(), loaded.policy.state_dict())
-    # the target networks are part of the policy and differ from the online ones after training
-    assert any("agent_net_target" in k for k in loaded.policy.state_dict())
+    # the target networks are saved too, and differ from the online ones after training
+    state = loaded.policy.state_dict()
+    online = {k: v for k, v in state.items() if k.startswith("agent_net.")}
+    target = {k.replace("agent_net.", "agent_net_target.", 1): v for k, v in online.items()}
+    assert target.keys() <= state.keys()
+    assert any(not th.equal(state[k], v) for k, v in target.items())
+    assert state_dicts_equal(model.explainer.state_dict(), loaded.explainer.state_dict())
     opt_a, opt_b = model.policy.optimizer.state_dict(), loaded.policy.optimizer.state_dict()
     assert len(opt_a["state"]) == len(opt_b["state"]) > 0
     for k in opt_a["state"]:

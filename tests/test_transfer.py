@@ -52,8 +52,10 @@ def test_adapt_registers_the_task(trained):
     # unseen goal 0 lies between sources 0 (nearest) and 1; of the two sources here, 0 is the nearer
     assert rep.weights["mattar/Navigation-0-v0"] > rep.weights["mattar/Navigation-2-v0"], rep.weights
     assert rep.source_errors["mattar/Navigation-0-v0"] < rep.source_errors["mattar/Navigation-2-v0"], rep.source_errors
-    result = trained.evaluate("mattar/Navigation-unseen-0-v0", n_episodes=4)
-    assert 0.0 <= result["success_rate"] <= 1.0 and result["mean_length"] > 0
+    # evaluate() feeds the registered z: the same episodes as with that z given by hand
+    result = trained.evaluate("mattar/Navigation-unseen-0-v0", n_episodes=4, seed=1)
+    by_hand = trained.evaluate("mattar/Navigation-unseen-0-v0", n_episodes=4, seed=1, z=rep.z)
+    assert result == by_hand and result["n_episodes"] == 4
 
 
 def test_inferring_on_a_source_points_at_it(trained):

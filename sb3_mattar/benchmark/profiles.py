@@ -183,9 +183,9 @@ PROFILES: dict[str, Profile] = {
             curve_every=20_000,
             curve_episodes=8,
             finetune_steps=50_000,
-            # Measured on this 2-core CPU (shared, load ~8): one policy update with 32 episodes per source
-            # task costs ~1.2 s, with 8 per task ~0.3 s (still 32 episodes per update over 4 sources); one
-            # explainer update with 256 transitions per source ~0.76 s, with 64 ~0.23 s.
+            # batches a quarter of the library's: an update of 8 episodes per task costs about a quarter of
+            # one of 32, an explainer update of 64 transitions per source a third of one of 256
+            # (benchmarks/train_throughput.py, benchmarks/phase1_speed.py)
             model_kwargs={
                 "batch_size": 8,
                 "exploration_steps": 20_000,

@@ -22,8 +22,6 @@ import dataclasses
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-import numpy as np
-
 OWN = "own"
 
 
@@ -243,6 +241,3 @@ def _split_groups(x: Any, start: int, groups: tuple[EntityGroup, ...]) -> tuple[
         start += g.size
     return out, x[..., start:]
 
-
-def as_float32(x: Any) -> np.ndarray:
-    return np.asarray(x, dtype=np.float32)

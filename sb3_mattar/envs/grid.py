@@ -35,7 +35,7 @@ MOVES = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int64)
 TOKEN_WIDTH = 3  # [flag, row, col]
 
 # n_agents -> (grid size, sight, step limit): the grid-map table of the authors' public grid MPE code
-# (/work/shared/DESIGN.md section 6 lists it); Gather uses the same sizes up to 9 agents
+# (docs/design.md lists it); Gather uses the same sizes up to 9 agents
 SPREAD_SIZES: dict[int, tuple[int, int, int]] = {
     2: (6, 5, 50),
     3: (8, 7, 50),

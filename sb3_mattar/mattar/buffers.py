@@ -1,4 +1,4 @@
-"""Episode buffers for multi-agent value decomposition (DESIGN.md section 4).
+"""Episode buffers for multi-agent value decomposition (docs/design.md, data flow).
 
 One :class:`EpisodeBuffer` per task: an episode-major ring buffer, preallocated once from the
 task's entity layout and episode limit. Rollouts write whole steps of ``n_envs`` parallel episodes

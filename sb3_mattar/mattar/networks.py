@@ -76,7 +76,7 @@ class CondMLP(nn.Module):
 
 
 def _present(tokens: th.Tensor) -> th.Tensor:
-    """An entity is absent when its token is all zeros (DESIGN.md section 2)."""
+    """An entity is absent when its token is all zeros (docs/design.md, entity layouts)."""
     return tokens.abs().sum(-1) > 0
 
 

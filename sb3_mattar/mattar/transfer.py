@@ -64,12 +64,9 @@ def infer_task_representation(
     good sources. Both terms are prediction losses on the same data, so ``lambda_loc`` has no units
     and keeps its meaning across task families and loss scales (unlike ``lambda_h``).
 
-    Measured on the case study's quick phase-1 budget (6 seeds x 8 unseen goals; the acceptance
-    rule: mu's two largest weights on the two nearest sources, >= 0.7 together), ``lambda_loc=1``
-    met the rule 48/48 times with ``lambda_h`` = 0 or 0.01 (and 32/32 on 4 seeds with 0.1; the
-    paper's objective: 41/48 at 0.01, 33/48 at 0.1) and kept >= 0.98 on the source itself when
-    inferring on each source (paper's objective: down to 0). ``lambda_loc=0.5`` was not enough
-    (one self-inference put 0.01 on the source).
+    On the Navigation case study, ``lambda_loc=1`` puts mu on the two goals nearest the unseen one
+    and keeps mu on a source when inferring on that source itself, where the paper's objective does
+    not (the measurements are in docs/results.md).
 
     :param explainer: the trained explainer (left unchanged).
     :param data: random-policy transitions of the new task.
