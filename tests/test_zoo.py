@@ -19,7 +19,10 @@ CONFIGS = sorted((ROOT / "zoo_configs").glob("*.yml"))
 # keys rl-zoo consumes itself; the rest goes to MATTAR's constructor
 ZOO_KEYS = {"n_timesteps", "n_envs", "monitor_kwargs", "policy", "env_wrapper", "callback", "normalize", "frame_stack"}
 # buffer_size: the sampler may choose batch_size up to 64, and a buffer must hold a batch
-TINY = "repr_steps:300 repr_updates:5 adapt_updates:5 buffer_size:64 batch_size:4 n_envs:2 target_update_interval:10"
+TINY = (
+    "phase1_kwargs:dict(steps=300,updates=5) transfer_kwargs:dict(updates=5) buffer_size:64 batch_size:4 n_envs:2 "
+    "target_update_interval:10"
+)
 
 pytest.importorskip("rl_zoo3")
 
@@ -136,6 +139,6 @@ def test_train_help_says_what_mattar_adds_before_rl_zoos_help():
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     ours, _, theirs = proc.stdout.partition("usage: sb3_mattar.zoo train")
-    for words in ("source tasks", "`sources`", "YAML keys", "repr_steps", "phase 1", "counts the policy's steps only"):
+    for words in ("source tasks", "`sources`", "YAML keys", "phase1_kwargs", "phase 1", "counts the policy's steps only"):
         assert words in ours, words
     assert "--algo" in theirs and "mattar" in theirs, "rl-zoo's own help must follow"

@@ -207,7 +207,14 @@ PROFILES: dict[str, Profile] = {
             curve_every=50_000,
             curve_episodes=16,
             finetune_steps=2_000_000,
-            note="paper: the paper's budget (2M steps, 5 seeds, 50k adaptation steps, 32 episodes).",
+            # a quarter of the authors' updates per episode: with four sources one update per episode is
+            # ~4 h per run here, a quarter fits 90 min, and per wall-clock second it learnt more
+            # (docs/results.md, "Learning the sources"); the library default stays the authors' 1
+            model_kwargs={"gradient_steps": 0.25},
+            note=(
+                "paper: the paper's budget (2M steps, 5 seeds, 50k adaptation steps, 32 episodes), with 0.25 "
+                "updates per collected episode (the authors': 1)."
+            ),
         ),
     )
 }

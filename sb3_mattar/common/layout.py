@@ -240,4 +240,3 @@ def _split_groups(x: Any, start: int, groups: tuple[EntityGroup, ...]) -> tuple[
         out[g.name] = block.reshape(*block.shape[:-1], g.count, g.width)
         start += g.size
     return out, x[..., start:]
-

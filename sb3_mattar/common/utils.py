@@ -1,9 +1,12 @@
-"""Torch thread handling shared by the algorithm: the library's work runs with its own thread count."""
+"""How the library's work runs: its own torch thread count, and glibc's allocator kept from returning memory."""
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import functools
+import os
 from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
 
@@ -45,11 +48,47 @@ def torch_threads(n_threads: int | None) -> Iterator[None]:
 
 
 def with_torch_threads(method: F) -> F:
-    """Decorate a method so it runs under ``torch_threads(self.n_threads)`` (see :func:`torch_threads`)."""
+    """Decorate a method so it runs under ``torch_threads(self.n_threads)`` (see :func:`torch_threads`),
+    after :func:`tune_malloc`."""
 
     @functools.wraps(method)
     def wrapper(self: Any, *args: Any, **kwargs: Any) -> Any:
+        tune_malloc()
         with torch_threads(getattr(self, "n_threads", None)):
             return method(self, *args, **kwargs)
 
     return wrapper  # type: ignore[return-value]
+
+
+# -- the allocator ----------------------------------------------------------------------------------
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_MALLOPT_SETTINGS = ((_M_MMAP_THRESHOLD, 1 << 30), (_M_TOP_PAD, 512 << 20), (_M_TRIM_THRESHOLD, 1 << 30))
+_malloc_tuned: bool | None = None
+
+
+def tune_malloc() -> bool:
+    """Keep the large blocks of a training update in glibc's heap for reuse (once per process).
+
+    An update on a big team creates tensors of tens of MB. By default glibc serves each from a fresh
+    ``mmap`` (its pages fault in on first touch) and trims freed memory back to the OS, which took a
+    third of a Spread-9 update; with a 1 GiB mmap threshold, a 512 MiB top pad
+    and a 1 GiB trim threshold the same updates run about 1.5x faster with the same results
+    (``benchmarks/malloc.py``). The price: freed memory stays with the process for reuse.
+
+    Does nothing off glibc or with the environment variable ``SB3_MATTAR_MALLOPT=0``.
+
+    :return: whether the settings are in place.
+    """
+    global _malloc_tuned
+    if _malloc_tuned is None:
+        _malloc_tuned = False
+        name = ctypes.util.find_library("c")
+        if os.environ.get("SB3_MATTAR_MALLOPT", "1") != "0" and name is not None:
+            try:
+                mallopt = ctypes.CDLL(name).mallopt
+            except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to tune
+                mallopt = None
+            if mallopt is not None:
+                _malloc_tuned = all(mallopt(param, value) == 1 for param, value in _MALLOPT_SETTINGS)
+    return _malloc_tuned
