@@ -71,10 +71,10 @@ def tune_malloc() -> bool:
     """Keep the large blocks of a training update in glibc's heap for reuse (once per process).
 
     An update on a big team creates tensors of tens of MB. By default glibc serves each from a fresh
-    ``mmap`` (its pages fault in on first touch) and trims freed memory back to the OS, which took a
-    third of a Spread-9 update; with a 1 GiB mmap threshold, a 512 MiB top pad
-    and a 1 GiB trim threshold the same updates run about 1.5x faster with the same results
-    (``benchmarks/malloc.py``). The price: freed memory stays with the process for reuse.
+    ``mmap`` (its pages fault in on first touch) and trims freed memory back to the OS. With a 1 GiB
+    mmap threshold, a 512 MiB top pad and a 1 GiB trim threshold a Spread-9 update ran 1.39x faster
+    (1251 -> 903 ms; Spread-4: no change) with the same parameters after it, for 24% more peak memory
+    (``benchmarks/malloc.py``, ``benchmarks/results/malloc.json``): freed memory stays with the process.
 
     Does nothing off glibc or with the environment variable ``SB3_MATTAR_MALLOPT=0``.
 
