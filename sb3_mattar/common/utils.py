@@ -92,3 +92,30 @@ def tune_malloc() -> bool:
             if mallopt is not None:
                 _malloc_tuned = all(mallopt(param, value) == 1 for param, value in _MALLOPT_SETTINGS)
     return _malloc_tuned
+
+
+# Deprecated aliases: the task helpers moved to sb3_mattar.common.tasks (`task_layout` is `get_layout`).
+_MOVED = {
+    "make_task_vec_env": "make_task_vec_env",
+    "check_team_spaces": "check_team_spaces",
+    "task_episode_limit": "task_episode_limit",
+    "task_id_of": "task_id_of",
+    "task_layout": "get_layout",
+    "TEAM_OBS_KEYS": "TEAM_OBS_KEYS",
+}
+
+
+def __getattr__(name: str) -> Any:
+    # resolved only when an old name is used
+    if name not in _MOVED:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+    import warnings
+
+    warnings.warn(
+        f"sb3_mattar.common.utils.{name} moved to sb3_mattar.common.tasks.{_MOVED[name]}; the old name goes in the "
+        "next release",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    return getattr(importlib.import_module("sb3_mattar.common.tasks"), _MOVED[name])

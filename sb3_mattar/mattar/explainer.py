@@ -428,7 +428,6 @@ def prediction_error(
 
 # Deprecated aliases: these names moved out of this module (the model) into one module per stage.
 _MOVED = {
-    "TransitionData": "transitions",
     "collect_random_transitions": "transitions",
     "sample_masked_actions": "transitions",
     "ExplainerHistory": "phase1",

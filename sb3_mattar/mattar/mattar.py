@@ -342,3 +342,18 @@ def infer_task_representation(model: MATTAR, env_or_data: Any, steps: int = 50_0
     :param kwargs: ``seed``, ``n_updates``, ``progress_bar``.
     """
     return model.infer_task_representation(env_or_data, steps=steps, **kwargs)
+
+
+def __getattr__(name: str) -> Any:
+    # deprecated aliases: TaskInfo and TaskRunner moved out of this module
+    moved = {"TaskInfo": "sb3_mattar.mattar.task_registry", "TaskRunner": "sb3_mattar.mattar.rollout"}
+    if name not in moved:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    warnings.warn(
+        f"sb3_mattar.mattar.mattar.{name} moved to {moved[name]}.{name}; the old name goes in the next release",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    return getattr(importlib.import_module(moved[name]), name)
