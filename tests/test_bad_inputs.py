@@ -22,7 +22,9 @@ from sb3_mattar.common.layout import EntityGroup, EntityLayout
 from sb3_mattar.common.team_env import TaskContractError, TeamEnv
 from sb3_mattar.common.validation import NonFiniteError
 from sb3_mattar.common.vec_env import make_team_vec_env
-from sb3_mattar.mattar.explainer import collect_random_transitions, infer_task_representation, train_explainer
+from sb3_mattar.mattar.phase1 import train_explainer
+from sb3_mattar.mattar.transfer import infer_task_representation
+from sb3_mattar.mattar.transitions import collect_random_transitions
 from tests._settings import FAST
 
 TASK = "mattar/Spread-2-v0"
@@ -389,18 +391,20 @@ def test_edited_hyperparameter_in_a_saved_file_is_refused(trained, tmp_path):
         ({"exploration_initial_eps": 2.0}, r"exploration_initial_eps must be a number in \[0, 1\], got 2.0"),
         ({"exploration_final_eps": -0.1}, r"exploration_final_eps must be a number in \[0, 1\]"),
         ({"exploration_steps": -5}, r"exploration_steps must be an int >= 0"),
-        ({"repr_updates": -1}, r"repr_updates must be an int >= 1"),
-        ({"repr_batch_size": 0}, r"repr_batch_size must be an int >= 1"),
-        ({"repr_steps": 0}, r"repr_steps must be an int >= 1"),
-        ({"repr_learning_rate": 0.0}, r"repr_learning_rate must be a number > 0"),
-        ({"lambda_h": float("nan")}, r"lambda_h must be a finite number .*got nan"),
-        ({"lambda1": -1.0}, r"lambda1 must be a number >= 0"),
-        ({"lambda2": float("inf")}, r"lambda2 must be a number >= 0"),
-        ({"lambda_loc": -0.5}, r"lambda_loc must be a number >= 0"),
+        ({"phase1_kwargs": {"updates": -1}}, r"phase1_kwargs\['updates'\] must be an int >= 1"),
+        ({"phase1_kwargs": {"batch_size": 0}}, r"phase1_kwargs\['batch_size'\] must be an int >= 1"),
+        ({"phase1_kwargs": {"steps": 0}}, r"phase1_kwargs\['steps'\] must be an int >= 1"),
+        ({"phase1_kwargs": {"learning_rate": 0.0}}, r"phase1_kwargs\['learning_rate'\] must be a number > 0"),
+        ({"transfer_kwargs": {"lambda_h": float("nan")}}, r"transfer_kwargs\['lambda_h'\] must be a finite number .*got nan"),
+        ({"phase1_kwargs": {"lambda1": -1.0}}, r"phase1_kwargs\['lambda1'\] must be a number >= 0"),
+        ({"phase1_kwargs": {"lambda2": float("inf")}}, r"phase1_kwargs\['lambda2'\] must be a number >= 0"),
+        ({"transfer_kwargs": {"lambda_loc": -0.5}}, r"transfer_kwargs\['lambda_loc'\] must be a number >= 0"),
+        ({"phase1_kwargs": {"step": 10}}, r"phase1_kwargs has no setting \['step'\]; its settings are"),
+        ({"phase1_kwargs": None, "repr_steps": 0}, r"phase1_kwargs\['steps'\] must be an int >= 1"),
         ({"learning_rate": -1e-3}, r"learning_rate must be a number >= 0 \(or a schedule"),
         ({"learning_rate": "fast"}, r"learning_rate must be a number >= 0"),
-        ({"adapt_updates": 0}, r"adapt_updates must be an int >= 1"),
-        ({"adapt_learning_rate": -1.0}, r"adapt_learning_rate must be a number > 0"),
+        ({"transfer_kwargs": {"updates": 0}}, r"transfer_kwargs\['updates'\] must be an int >= 1"),
+        ({"transfer_kwargs": {"learning_rate": -1.0}}, r"transfer_kwargs\['learning_rate'\] must be a number > 0"),
         ({"n_envs": 0}, r"n_envs must be an int >= 1"),
         ({"buffer_size": 2.5}, r"buffer_size must be an int >= 1 \(episodes kept per task\), got 2.5"),
         ({"task_rep": "random"}, r"task_rep must be one of \('learned', 'zero'\), got 'random'"),

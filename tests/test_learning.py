@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import pytest
+
 from sb3_mattar import MATTAR
 
 
+@pytest.mark.slow
 def test_spread_2_learns():
     # tuned for a short CI run (the defaults are the paper's): faster epsilon decay, lr 1e-3,
     # batches of 16 episodes, target update every 100 episodes
@@ -16,8 +19,7 @@ def test_spread_2_learns():
         learning_rate=1e-3,
         exploration_steps=8000,
         target_update_interval=100,
-        repr_steps=2000,
-        repr_updates=50,
+        phase1_kwargs={"steps": 2000, "updates": 50},
         seed=0,
     )
     untrained = model.evaluate("mattar/Spread-2-v0", n_episodes=64, seed=7)

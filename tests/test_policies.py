@@ -10,7 +10,8 @@ import torch as th
 from conftest import MockTeamEnv
 
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
-from sb3_mattar.mattar.policies import EntityAttention, EntityEmbedding, PINPolicy
+from sb3_mattar.mattar.networks import EntityAttention, EntityEmbedding
+from sb3_mattar.mattar.policies import PINPolicy
 
 
 def make_policy(env: MockTeamEnv, **kwargs) -> PINPolicy:
@@ -80,7 +81,7 @@ def test_entity_attention_folded_equals_textbook_attention(n_heads):
 def test_networks_equal_their_textbook_forms(n_heads):
     """Agent network and mixer, written out plainly (per-type embeddings, textbook attention, concatenated
     inputs): the folded modules compute the same functions."""
-    from sb3_mattar.mattar.policies import _contiguous_split, _state_tokens
+    from sb3_mattar.mattar.networks import _contiguous_split, _state_tokens
 
     env = MockTeamEnv(n_agents=3, n_enemies=2)
     policy = make_policy(env, n_heads=n_heads, attn_dim=16)
@@ -134,13 +135,13 @@ def _nearest_landmark_moves(obs: np.ndarray, layout: EntityLayout) -> tuple[np.n
 def test_agent_network_can_find_the_nearest_landmark(task):
     """Capacity probe: trained supervised on random-policy observations, the agent network predicts the move
     toward the nearest landmark. Keys linear in the raw tokens cannot (score linear in the offset: ~0.5-0.6)."""
-    from sb3_mattar.common.utils import task_layout
+    from sb3_mattar.common.tasks import get_layout
     from sb3_mattar.common.vec_env import make_team_vec_env
 
     th.manual_seed(0)
     rng = np.random.default_rng(0)
     vec = make_team_vec_env(task, n_envs=8, seed=0)
-    layout = task_layout(vec)
+    layout = get_layout(vec)
     obs, samples = vec.reset(), []
     for _ in range(1000):
         samples.append(obs["obs"].reshape(-1, layout.obs_dim))

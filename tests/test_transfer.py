@@ -7,7 +7,7 @@ import pytest
 import torch as th
 
 from sb3_mattar import MATTAR, EntityGroup, EntityLayout, LayoutError, TaskRepresentation
-from sb3_mattar.mattar.explainer import TransitionData
+from sb3_mattar.mattar.transitions import TransitionData
 
 SOURCES = ["mattar/Navigation-0-v0", "mattar/Navigation-2-v0"]
 SMALL = {
@@ -15,10 +15,8 @@ SMALL = {
     "batch_size": 4,
     "buffer_size": 40,
     "target_update_interval": 20,
-    "repr_steps": 3000,
-    "repr_updates": 300,
-    "repr_batch_size": 128,
-    "adapt_updates": 150,
+    "phase1_kwargs": {"steps": 3000, "updates": 300, "batch_size": 128},
+    "transfer_kwargs": {"updates": 150},
     "seed": 0,
 }
 
@@ -47,15 +45,17 @@ def test_adapt_registers_the_task(trained):
     zs = np.stack([trained.get_task(s).z for s in SOURCES])
     np.testing.assert_allclose(rep.z, np.array([rep.weights[s] for s in SOURCES]) @ zs, atol=1e-5)
     assert set(rep.source_errors) == set(SOURCES)
-    assert len(rep.loss_curve) == SMALL["adapt_updates"]
+    assert len(rep.loss_curve) == SMALL["transfer_kwargs"]["updates"]
     info = trained.get_task("mattar/Navigation-unseen-0-v0")
     assert not info.is_source
     np.testing.assert_array_equal(trained.task_z("mattar/Navigation-unseen-0-v0"), rep.z)
     # unseen goal 0 lies between sources 0 (nearest) and 1; of the two sources here, 0 is the nearer
     assert rep.weights["mattar/Navigation-0-v0"] > rep.weights["mattar/Navigation-2-v0"], rep.weights
     assert rep.source_errors["mattar/Navigation-0-v0"] < rep.source_errors["mattar/Navigation-2-v0"], rep.source_errors
-    result = trained.evaluate("mattar/Navigation-unseen-0-v0", n_episodes=4)
-    assert 0.0 <= result["success_rate"] <= 1.0 and result["mean_length"] > 0
+    # evaluate() feeds the registered z: the same episodes as with that z given by hand
+    result = trained.evaluate("mattar/Navigation-unseen-0-v0", n_episodes=4, seed=1)
+    by_hand = trained.evaluate("mattar/Navigation-unseen-0-v0", n_episodes=4, seed=1, z=rep.z)
+    assert result == by_hand and result["n_episodes"] == 4
 
 
 def test_inferring_on_a_source_points_at_it(trained):
@@ -68,7 +68,7 @@ def test_inferring_on_a_source_points_at_it(trained):
 
 def test_infer_from_data_does_not_register(trained):
     from sb3_mattar.common.vec_env import make_team_vec_env
-    from sb3_mattar.mattar.explainer import collect_random_transitions
+    from sb3_mattar.mattar.transitions import collect_random_transitions
 
     data = collect_random_transitions(make_team_vec_env("mattar/Navigation-unseen-4-v0", n_envs=4), 800, seed=1)
     assert isinstance(data, TransitionData)
@@ -79,20 +79,26 @@ def test_infer_from_data_does_not_register(trained):
 
 def test_lambda_loc_reaches_the_inference(trained):
     from sb3_mattar.common.vec_env import make_team_vec_env
-    from sb3_mattar.mattar.explainer import collect_random_transitions, infer_task_representation
+    from sb3_mattar.mattar.transfer import infer_task_representation
+    from sb3_mattar.mattar.transitions import collect_random_transitions
 
     data = collect_random_transitions(make_team_vec_env("mattar/Navigation-unseen-1-v0", n_envs=4), 800, seed=1)
     zs = {s: trained.get_task(s).z for s in SOURCES}
-    kwargs = {"n_updates": 20, "lr": trained.adapt_learning_rate, "lambda_h": trained.lambda_h, "seed": 0}
-    assert trained.lambda_loc == 1.0
+    kwargs = {
+        "n_updates": 20,
+        "lr": trained.transfer_kwargs["learning_rate"],
+        "lambda_h": trained.transfer_kwargs["lambda_h"],
+        "seed": 0,
+    }
+    assert trained.transfer_kwargs["lambda_loc"] == 1.0
     try:
         for lambda_loc in (1.0, 0.0):
-            trained.lambda_loc = lambda_loc
+            trained.transfer_kwargs["lambda_loc"] = lambda_loc
             rep = trained.infer_task_representation(data, n_updates=20, seed=0)
             expected = infer_task_representation(trained.explainer, data, zs, lambda_loc=lambda_loc, **kwargs)
             assert rep.loss_curve == pytest.approx(expected.loss_curve, rel=1e-6), lambda_loc
     finally:
-        trained.lambda_loc = 1.0
+        trained.transfer_kwargs["lambda_loc"] = 1.0
 
 
 def test_save_load_keeps_adapted_tasks_exactly(trained, tmp_path):
@@ -166,7 +172,7 @@ def test_adapt_to_other_widths_is_a_clear_error(trained):
 
 
 def test_zero_task_rep_feeds_zero_to_adapted_tasks():
-    model = MATTAR("PINPolicy", SOURCES, task_rep="zero", **{**SMALL, "repr_steps": 500, "repr_updates": 5})
+    model = MATTAR("PINPolicy", SOURCES, task_rep="zero", **{**SMALL, "phase1_kwargs": {"steps": 500, "updates": 5}})
     model.learn(100)
     rep = model.adapt("mattar/Navigation-unseen-0-v0", steps=300, n_updates=5)
     assert np.abs(rep.z).sum() > 0
@@ -178,6 +184,6 @@ def test_without_task_rep_any_task_evaluates_unregistered():
     model.learn(100)
     result = model.evaluate("mattar/Navigation-unseen-2-v0", n_episodes=2)
     assert result["n_episodes"] == 2 and "mattar/Navigation-unseen-2-v0" not in model.task_ids
-    with_rep = MATTAR("PINPolicy", SOURCES, **{**SMALL, "repr_steps": 200, "repr_updates": 2})
+    with_rep = MATTAR("PINPolicy", SOURCES, **{**SMALL, "phase1_kwargs": {"steps": 200, "updates": 2}})
     with pytest.raises(KeyError, match="unknown task"):
         with_rep.evaluate("mattar/Navigation-unseen-2-v0", n_episodes=2)

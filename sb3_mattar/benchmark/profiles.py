@@ -168,10 +168,8 @@ PROFILES: dict[str, Profile] = {
                 "batch_size": 8,
                 "buffer_size": 200,
                 "exploration_steps": 1_000,
-                "repr_steps": 500,
-                "repr_updates": 50,
-                "repr_batch_size": 64,
-                "adapt_updates": 30,
+                "phase1_kwargs": {"steps": 500, "updates": 50, "batch_size": 64},
+                "transfer_kwargs": {"updates": 30},
                 "target_update_interval": 20,
             },
             note="tiny: a smoke test (CI); its figures mean nothing.",
@@ -185,15 +183,13 @@ PROFILES: dict[str, Profile] = {
             curve_every=20_000,
             curve_episodes=8,
             finetune_steps=50_000,
-            # Measured on this 2-core CPU (shared, load ~8): one policy update with 32 episodes per source
-            # task costs ~1.2 s, with 8 per task ~0.3 s (still 32 episodes per update over 4 sources); one
-            # explainer update with 256 transitions per source ~0.76 s, with 64 ~0.23 s.
+            # batches a quarter of the library's: an update of 8 episodes per task costs about a quarter of
+            # one of 32, an explainer update of 64 transitions per source a third of one of 256
+            # (benchmarks/train_throughput.py, benchmarks/phase1_speed.py)
             model_kwargs={
                 "batch_size": 8,
                 "exploration_steps": 20_000,
-                "repr_steps": 5_000,
-                "repr_updates": 300,
-                "repr_batch_size": 64,
+                "phase1_kwargs": {"steps": 5_000, "updates": 300, "batch_size": 64},
             },
             note=(
                 "quick: 2 seeds, 100k training steps, 5k adaptation steps, batches of 8 episodes per task, "
@@ -211,7 +207,14 @@ PROFILES: dict[str, Profile] = {
             curve_every=50_000,
             curve_episodes=16,
             finetune_steps=2_000_000,
-            note="paper: the paper's budget (2M steps, 5 seeds, 50k adaptation steps, 32 episodes).",
+            # a quarter of the authors' updates per episode: with four sources one update per episode is
+            # ~4 h per run here, a quarter fits 90 min, and per wall-clock second it learnt more
+            # (docs/results.md, "Learning the sources"); the library default stays the authors' 1
+            model_kwargs={"gradient_steps": 0.25},
+            note=(
+                "paper: the paper's budget (2M steps, 5 seeds, 50k adaptation steps, 32 episodes), with 0.25 "
+                "updates per collected episode (the authors': 1)."
+            ),
         ),
     )
 }

@@ -22,8 +22,6 @@ import dataclasses
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-import numpy as np
-
 OWN = "own"
 
 
@@ -191,9 +189,7 @@ class EntityLayout:
                 raise LayoutError(f"{kind} differ: {sorted(a)} in {name} but {sorted(b)} in {other_name}")
         for attr in ("n_basic_actions", "target_group", "agent_state_group"):
             if getattr(self, attr) != getattr(other, attr):
-                raise LayoutError(
-                    f"{attr} is {getattr(self, attr)!r} in {name} but {getattr(other, attr)!r} in {other_name}"
-                )
+                raise LayoutError(f"{attr} is {getattr(self, attr)!r} in {name} but {getattr(other, attr)!r} in {other_name}")
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable description (saved with a model)."""
@@ -244,7 +240,3 @@ def _split_groups(x: Any, start: int, groups: tuple[EntityGroup, ...]) -> tuple[
         out[g.name] = block.reshape(*block.shape[:-1], g.count, g.width)
         start += g.size
     return out, x[..., start:]
-
-
-def as_float32(x: Any) -> np.ndarray:
-    return np.asarray(x, dtype=np.float32)

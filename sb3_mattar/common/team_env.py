@@ -34,6 +34,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from sb3_mattar.common.batched import BatchedParallelEnv
 from sb3_mattar.common.layout import EntityLayout
 from sb3_mattar.common.validation import NonFiniteError, check_finite_array, check_mask
 
@@ -63,6 +64,17 @@ def is_team_space(observation_space: spaces.Space, action_space: spaces.Space) -
         and {"obs", "state", "action_mask"} <= set(observation_space.spaces)
         and isinstance(action_space, spaces.MultiDiscrete)
     )
+
+
+def flat_layout(what: str, n_agents: int, obs_dim: int, state_dim: int, n_actions: int) -> EntityLayout:
+    """The fallback of an env that declares no entity layout (one own token per observation), with a warning."""
+    warnings.warn(
+        f"{what} declares no entity layout: each agent's observation is read as one own token (EntityLayout.flat), "
+        "so this task cannot transfer across team sizes",
+        UserWarning,
+        stacklevel=4,
+    )
+    return EntityLayout.flat(n_agents, obs_dim, state_dim, n_actions)
 
 
 class TeamEnv(gym.Env):
@@ -109,8 +121,6 @@ class TeamEnv(gym.Env):
         self.layout = self._resolve_layout(layout, obs_dim, state_dim)
         self.observation_space, self.action_space = team_spaces(self.layout)
         # our own batched families: step the core directly, no per-agent dicts
-        from sb3_mattar.envs.base import BatchedParallelEnv
-
         self._core = parallel_env.core if isinstance(parallel_env, BatchedParallelEnv) else None
         self._mask: np.ndarray = np.ones((self.n_agents, self.n_actions), dtype=np.int8)
         self._agent_range = np.arange(self.n_agents)
@@ -171,13 +181,7 @@ class TeamEnv(gym.Env):
         if layout is None:
             layout = getattr(self.parallel_env, "layout", None)
         if layout is None:
-            warnings.warn(
-                f"{type(self.parallel_env).__name__} declares no entity layout: each agent's observation is read as one "
-                "own token (EntityLayout.flat), so this task cannot transfer across team sizes",
-                UserWarning,
-                stacklevel=3,
-            )
-            return EntityLayout.flat(self.n_agents, obs_dim, state_dim, self.n_actions)
+            return flat_layout(type(self.parallel_env).__name__, self.n_agents, obs_dim, state_dim, self.n_actions)
         if not isinstance(layout, EntityLayout):
             raise TypeError(f"layout must be an EntityLayout, got {type(layout).__name__}")
         for what, declared, found in (

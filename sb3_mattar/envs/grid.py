@@ -26,8 +26,8 @@ from typing import Any, ClassVar
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from sb3_mattar.common.batched import BatchedParallelEnv, BatchedTaskCore
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
-from sb3_mattar.envs.base import BatchedParallelEnv, BatchedTaskCore
 
 N_BASIC_ACTIONS = 5
 # row/col change of each action: no-op, north, south, west, east
@@ -35,7 +35,7 @@ MOVES = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int64)
 TOKEN_WIDTH = 3  # [flag, row, col]
 
 # n_agents -> (grid size, sight, step limit): the grid-map table of the authors' public grid MPE code
-# (/work/shared/DESIGN.md section 6 lists it); Gather uses the same sizes up to 9 agents
+# (docs/design.md lists it); Gather uses the same sizes up to 9 agents
 SPREAD_SIZES: dict[int, tuple[int, int, int]] = {
     2: (6, 5, 50),
     3: (8, 7, 50),
