@@ -252,3 +252,15 @@ def test_buffer_into_a_smaller_buffer_keeps_the_latest_episodes(saved, tmp_path)
     newest = [(src.pos - 5 + i) % src.buffer_size for i in range(5)]
     assert dst.full and dst.pos == 0
     np.testing.assert_array_equal(dst.data["obs"], src.data["obs"][newest])
+
+
+def test_sb3_schedules_round_trip_without_pickle(tmp_path):
+    # rl-zoo wraps a constant learning rate in SB3's ConstantSchedule: such a file loads without allow_pickle
+    from stable_baselines3.common.utils import ConstantSchedule, LinearSchedule
+
+    for lr in (ConstantSchedule(5e-4), LinearSchedule(1e-3, 1e-4, 0.5)):
+        model = MATTAR("PINPolicy", "mattar/Spread-2-v0", learning_rate=lr, use_task_rep=False, n_envs=2, buffer_size=32)
+        model.save(tmp_path / "lr.zip")
+        loaded = MATTAR.load(tmp_path / "lr.zip")
+        assert type(loaded.learning_rate) is type(lr)
+        assert [loaded.lr_schedule(p) for p in (1.0, 0.5, 0.0)] == [lr(p) for p in (1.0, 0.5, 0.0)]

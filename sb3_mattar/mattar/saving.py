@@ -95,10 +95,46 @@ def encode_save_data(model: MATTAR, data: dict[str, Any]) -> dict[str, Any]:
         space = getattr(model, name, None)
         twins[name] = None if space is None else space_to_plain(space)
     twins["policy_kwargs"] = to_plain(model.policy_kwargs, "policy_kwargs")
-    if isinstance(model.learning_rate, (int, float)):
-        twins["learning_rate"] = float(model.learning_rate)
+    learning_rate = schedule_to_plain(model.learning_rate)
+    if learning_rate is not None:
+        twins["learning_rate"] = learning_rate
     data[PLAIN_KEY] = twins
     return data
+
+
+# SB3's schedule classes (rl-zoo wraps a constant learning rate in ConstantSchedule): saved by their fields
+_SCHEDULES = {
+    "ConstantSchedule": ("val",),
+    "LinearSchedule": ("start", "end", "end_fraction"),
+    "FloatSchedule": ("value_schedule",),
+}
+
+
+def schedule_to_plain(value: Any) -> Any:
+    """A number, or one of SB3's schedule classes as ``{"schedule": name, field: value}``; None for anything else
+    (a function: it can only be pickled)."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    name = type(value).__name__
+    if name in _SCHEDULES and type(value).__module__ == "stable_baselines3.common.utils":
+        fields = {field: schedule_to_plain(getattr(value, field)) for field in _SCHEDULES[name]}
+        if all(v is not None for v in fields.values()):
+            return {"schedule": name, **fields}
+    return None
+
+
+def schedule_from_plain(data: Any, where: str) -> Any:
+    """The inverse of :func:`schedule_to_plain`; a ValueError names ``where`` for anything else."""
+    if isinstance(data, (int, float)) and not isinstance(data, bool):
+        return float(data)
+    if not isinstance(data, dict) or data.get("schedule") not in _SCHEDULES:
+        raise ValueError(f"{where} must be a number or one of SB3's schedules {sorted(_SCHEDULES)}, got {data!r:.200}")
+    from stable_baselines3.common import utils as sb3_utils
+
+    fields = _SCHEDULES[data["schedule"]]
+    if set(data) != {"schedule", *fields}:
+        raise ValueError(f"{where}: {data['schedule']} needs the fields {list(fields)}, got {sorted(data)}")
+    return getattr(sb3_utils, data["schedule"])(*(schedule_from_plain(data[f], where) for f in fields))
 
 
 def _plain_info(item: Any) -> Any:
@@ -193,7 +229,7 @@ def _decode_twins(cls: type[MATTAR], twins: dict[str, Any], raw: dict[str, Any],
     if not isinstance(out["policy_kwargs"], dict):
         raise ValueError(f"{path}: policy_kwargs must be a dict, got {type(out['policy_kwargs']).__name__}")
     if "learning_rate" in twins:
-        out["learning_rate"] = twins["learning_rate"]
+        out["learning_rate"] = schedule_from_plain(twins["learning_rate"], f"{path}: learning_rate")
     # rebuilt from learning_rate by _setup_model
     out["lr_schedule"] = None
     return {k: v for k, v in out.items() if k in raw}
