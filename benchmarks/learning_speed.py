@@ -134,6 +134,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "resumes": state["resumes"],
         "num_timesteps": int(model.num_timesteps),
         "stopped_by_wall_clock": state["train_wall_s"] >= args.max_wall_s,
+        "stopped_when_solved": _solved(state["curve"], args.stop_when_solved),
         "final_success": state["curve"][-1]["success"],
         "curve": state["curve"],
     }
@@ -166,6 +167,13 @@ def _start_or_resume(args: argparse.Namespace, sources: list[str], folder: str, 
     state.setdefault("commits", [])
     print(f"resumed {name} at {model.num_timesteps} steps ({state['train_wall_s']:.0f} s of training)", flush=True)
     return model, state
+
+
+def _solved(curve: list[dict[str, Any]], level: float | None) -> bool:
+    """Every source at ``level`` or more in the last two evaluations (``--stop-when-solved``)."""
+    if level is None or len(curve) < 2:
+        return False
+    return all(min(point["success"].values()) >= level for point in curve[-2:])
 
 
 def _point(model: Any, wall_s: float, success: dict[str, float]) -> dict[str, Any]:
@@ -202,7 +210,7 @@ def _curve_callback(model: Any, state: dict[str, Any], args: argparse.Namespace,
                 print(json.dumps(point), flush=True)
                 self.t0 += time.perf_counter() - pause
                 self.next_eval = self.num_timesteps + args.eval_every
-            return self.wall() < args.max_wall_s
+            return self.wall() < args.max_wall_s and not _solved(state["curve"], args.stop_when_solved)
 
         def _on_rollout_start(self) -> None:
             # at a rollout start every counter describes finished work: a resumed run repeats the uninterrupted one
@@ -291,6 +299,13 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--steps", type=int, default=2_000_000, help="env steps over all sources (default: %(default)s)")
     r.add_argument("--max-wall-s", type=float, default=90 * 60, help="training wall-clock cap (default: %(default)s)")
+    r.add_argument(
+        "--stop-when-solved",
+        type=float,
+        default=None,
+        metavar="LEVEL",
+        help="stop once every source has succeeded at >= LEVEL in two evaluations in a row (frees the core)",
+    )
     r.add_argument("--eval-every", type=int, default=100_000, help="env steps between evaluations (default: %(default)s)")
     r.add_argument("--eval-episodes", type=int, default=32, help="episodes per source per evaluation (default: %(default)s)")
     r.add_argument("--checkpoint-every", type=float, default=600, help="seconds between checkpoints (default: %(default)s)")
