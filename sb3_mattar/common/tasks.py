@@ -17,20 +17,11 @@ from sb3_mattar.common.vec_env import EnvCopyError, get_layout, make_team_vec_en
 TEAM_OBS_KEYS = ("obs", "state", "action_mask")
 
 
-def make_task_vec_env(
-    env: Any,
-    n_envs: int = 1,
-    seed: int | None = None,
-    vec_env_cls: type[VecEnv] | None = None,
-    env_kwargs: dict[str, Any] | None = None,
-    verbose: int = 0,
-) -> VecEnv:
-    """A VecEnv of ``n_envs`` copies of a task given as a ``mattar/...`` id, gymnasium id, TeamEnv,
-    PettingZoo ParallelEnv or VecEnv (through :func:`sb3_mattar.common.vec_env.make_team_vec_env`).
-
-    An env instance that cannot be copied runs alone (``n_envs=1``), with a note at ``verbose >= 1``.
-    """
-    kwargs = {"seed": seed, "vec_env_cls": vec_env_cls, "env_kwargs": env_kwargs, "verbose": verbose}
+def make_task_vec_env(env: Any, n_envs: int = 1, verbose: int = 0, **kwargs: Any) -> VecEnv:
+    """:func:`sb3_mattar.common.vec_env.make_team_vec_env` (``kwargs``: its ``seed``, ``vec_env_cls``,
+    ``env_kwargs``), except that an env instance that cannot be copied runs alone (``n_envs=1``, with a
+    note at ``verbose >= 1``) and anything without team spaces is refused with a TypeError."""
+    kwargs["verbose"] = verbose
     try:
         vec_env = make_team_vec_env(env, n_envs=n_envs, **kwargs)
     except EnvCopyError as error:

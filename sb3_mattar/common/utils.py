@@ -94,28 +94,41 @@ def tune_malloc() -> bool:
     return _malloc_tuned
 
 
-# Deprecated aliases: the task helpers moved to sb3_mattar.common.tasks (`task_layout` is `get_layout`).
+def moved_attribute(module: str, name: str, moved: dict[str, str]) -> Any:
+    """A module-level ``__getattr__``'s answer for a name that moved: a DeprecationWarning, then the object.
+
+    :param module: the old module's name.
+    :param name: the name asked for.
+    :param moved: old name -> ``"new.module:new_name"``.
+    :raise AttributeError: for a name that is not in ``moved``.
+    """
+    if name not in moved:
+        raise AttributeError(f"module {module!r} has no attribute {name!r}")
+    import importlib
+    import warnings
+
+    target, new_name = moved[name].split(":")
+    warnings.warn(
+        f"{module}.{name} moved to {target}.{new_name}; the old name goes in the next release",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    return getattr(importlib.import_module(target), new_name)
+
+
+# deprecated aliases: the task helpers moved to sb3_mattar.common.tasks (`task_layout` is `get_layout`)
 _MOVED = {
-    "make_task_vec_env": "make_task_vec_env",
-    "check_team_spaces": "check_team_spaces",
-    "task_episode_limit": "task_episode_limit",
-    "task_id_of": "task_id_of",
-    "task_layout": "get_layout",
-    "TEAM_OBS_KEYS": "TEAM_OBS_KEYS",
+    old: f"sb3_mattar.common.tasks:{new}"
+    for old, new in {
+        "make_task_vec_env": "make_task_vec_env",
+        "check_team_spaces": "check_team_spaces",
+        "task_episode_limit": "task_episode_limit",
+        "task_id_of": "task_id_of",
+        "task_layout": "get_layout",
+        "TEAM_OBS_KEYS": "TEAM_OBS_KEYS",
+    }.items()
 }
 
 
 def __getattr__(name: str) -> Any:
-    # resolved only when an old name is used
-    if name not in _MOVED:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    import importlib
-    import warnings
-
-    warnings.warn(
-        f"sb3_mattar.common.utils.{name} moved to sb3_mattar.common.tasks.{_MOVED[name]}; the old name goes in the "
-        "next release",
-        DeprecationWarning,
-        stacklevel=2,
-    )
-    return getattr(importlib.import_module("sb3_mattar.common.tasks"), _MOVED[name])
+    return moved_attribute(__name__, name, _MOVED)

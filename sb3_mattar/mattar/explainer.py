@@ -17,9 +17,7 @@ tasks apart is z.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import math
-import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -29,6 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_mattar.common.layout import OWN, EntityLayout
+from sb3_mattar.common.utils import moved_attribute
 from sb3_mattar.mattar.networks import module_key
 from sb3_mattar.mattar.transitions import TensorDict, TransitionData
 
@@ -426,25 +425,16 @@ def prediction_error(
     return total / max(n, 1)
 
 
-# Deprecated aliases: these names moved out of this module (the model) into one module per stage.
+# deprecated aliases: these names moved out of this module (the model) into one module per stage
 _MOVED = {
-    "collect_random_transitions": "transitions",
-    "sample_masked_actions": "transitions",
-    "ExplainerHistory": "phase1",
-    "train_explainer": "phase1",
-    "stack_batches": "phase1",
-    "infer_task_representation": "transfer",
+    "collect_random_transitions": "sb3_mattar.mattar.transitions:collect_random_transitions",
+    "sample_masked_actions": "sb3_mattar.mattar.transitions:sample_masked_actions",
+    "ExplainerHistory": "sb3_mattar.mattar.phase1:ExplainerHistory",
+    "train_explainer": "sb3_mattar.mattar.phase1:train_explainer",
+    "stack_batches": "sb3_mattar.mattar.phase1:stack_batches",
+    "infer_task_representation": "sb3_mattar.mattar.transfer:infer_task_representation",
 }
 
 
 def __getattr__(name: str) -> Any:
-    # resolved only when an old name is used, so the model module itself imports no later stage
-    if name not in _MOVED:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    module = f"sb3_mattar.mattar.{_MOVED[name]}"
-    warnings.warn(
-        f"sb3_mattar.mattar.explainer.{name} moved to {module}.{name}; the old name goes in the next release",
-        DeprecationWarning,
-        stacklevel=2,
-    )
-    return getattr(importlib.import_module(module), name)
+    return moved_attribute(__name__, name, _MOVED)

@@ -17,7 +17,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import configure_logger
 
 from sb3_mattar.common.tasks import get_layout, task_episode_limit, task_id_of
-from sb3_mattar.common.utils import with_torch_threads
+from sb3_mattar.common.utils import moved_attribute, with_torch_threads
 from sb3_mattar.common.validation import check_int
 from sb3_mattar.mattar.explainer import RepresentationExplainer
 from sb3_mattar.mattar.hyperparameters import DEPRECATED_NAMES, grouped_settings, validate_representation
@@ -344,16 +344,9 @@ def infer_task_representation(model: MATTAR, env_or_data: Any, steps: int = 50_0
     return model.infer_task_representation(env_or_data, steps=steps, **kwargs)
 
 
-def __getattr__(name: str) -> Any:
-    # deprecated aliases: TaskInfo and TaskRunner moved out of this module
-    moved = {"TaskInfo": "sb3_mattar.mattar.task_registry", "TaskRunner": "sb3_mattar.mattar.rollout"}
-    if name not in moved:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    import importlib
+# deprecated aliases: TaskInfo and TaskRunner moved out of this module
+_MOVED = {"TaskInfo": "sb3_mattar.mattar.task_registry:TaskInfo", "TaskRunner": "sb3_mattar.mattar.rollout:TaskRunner"}
 
-    warnings.warn(
-        f"sb3_mattar.mattar.mattar.{name} moved to {moved[name]}.{name}; the old name goes in the next release",
-        DeprecationWarning,
-        stacklevel=2,
-    )
-    return getattr(importlib.import_module(moved[name]), name)
+
+def __getattr__(name: str) -> Any:
+    return moved_attribute(__name__, name, _MOVED)
