@@ -103,6 +103,9 @@ def test_one_explainer_reads_every_team_size_and_rejects_other_widths():
         per_sample = explainer.loss(batch, z, reduce=False, layout=data.layout)
         assert per_sample.shape == (16,) and th.isfinite(per_sample).all()
         preds = explainer.predict(batch, data.layout, z)
+        # calling the module gives its predictions (the loss is explainer.loss)
+        called = explainer(batch, z, layout=data.layout)
+        assert called.keys() == preds.keys() and all(th.equal(called[k], preds[k]) for k in preds)
         n = data.layout.n_agents
         assert preds["state:agent"].shape == (16, n, n, 2)
         assert preds["obs:enemy"].shape == (16, n, 2, 2)

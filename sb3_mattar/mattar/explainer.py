@@ -371,8 +371,12 @@ class RepresentationExplainer(nn.Module):
         per_sample = (per_agent * alive).sum(-1) / alive.sum(-1).clamp(min=1)
         return per_sample.mean() if reduce else per_sample
 
-    def forward(self, batch: Mapping[str, th.Tensor], z: th.Tensor | np.ndarray) -> th.Tensor:
-        return self.loss(batch, z)
+    def forward(
+        self, batch: Mapping[str, th.Tensor], z: th.Tensor | np.ndarray, layout: EntityLayout | None = None
+    ) -> TensorDict:
+        """The forward model's predictions (:meth:`predict`, on the explainer's own layout by default); the
+        loss is :meth:`loss`."""
+        return self.predict(batch, layout or self.layout, z)
 
 
 def _cat(tokens: list[th.Tensor], like: th.Tensor) -> th.Tensor:
