@@ -27,6 +27,7 @@ Prints the figures and writes ``benchmarks/results/train_throughput.json``.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import platform
@@ -47,6 +48,13 @@ SOURCE_SETS = {
 }
 
 
+def _small_phase1(cls: type) -> dict:
+    # the --compare-with baseline may predate phase1_kwargs (its flat names are repr_steps / repr_updates)
+    if "phase1_kwargs" in inspect.signature(cls).parameters:
+        return {"phase1_kwargs": {"steps": 1000, "updates": 20}}
+    return {"repr_steps": 1000, "repr_updates": 20}
+
+
 def measure(task: str, threads: int, steps: int, n_envs: int, n_updates: int, seed: int = 0) -> dict:
     th.set_num_threads(threads)  # for model.train() called directly; learn() uses the model's n_threads
     model = MATTAR(
@@ -56,7 +64,7 @@ def measure(task: str, threads: int, steps: int, n_envs: int, n_updates: int, se
         batch_size=32,
         gradient_steps=1.0,
         seed=seed,
-        phase1_kwargs={"steps": 1000, "updates": 20},
+        **_small_phase1(MATTAR),
         n_threads=threads,
     )
     # warm up: fill the buffer past one batch (training starts at 32 episodes), then time
