@@ -29,7 +29,13 @@ from sb3_mattar.common.validation import check_finite_array, check_int
 from sb3_mattar.mattar import evaluation
 from sb3_mattar.mattar.policies import PINPolicy
 from sb3_mattar.mattar.saving import PLAIN_KEY, encode_save_data, safe_load_arguments
-from sb3_mattar.mattar.task_registry import TaskInfo, check_task_layout, resolve_task, source_representation
+from sb3_mattar.mattar.task_registry import (
+    TaskInfo,
+    check_task_layout,
+    registered_task,
+    resolve_task,
+    source_representation,
+)
 
 SelfTeam = TypeVar("SelfTeam", bound="TeamAlgorithm")
 
@@ -143,7 +149,7 @@ class TeamAlgorithm(BaseAlgorithm):
 
     def get_task(self, task_id: str) -> TaskInfo:
         """The registry entry of ``task_id`` (KeyError naming the known tasks if unknown)."""
-        return resolve_task(self.task_registry, None, (), task_id)
+        return registered_task(self.task_registry, task_id)
 
     def register_task(
         self, task_id: str, z: np.ndarray, layout: EntityLayout | None = None, episode_limit: int | None = None

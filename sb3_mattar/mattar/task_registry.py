@@ -99,15 +99,20 @@ def check_task_layout(model_layout: EntityLayout, layout: EntityLayout, task_id:
         )
 
 
+def registered_task(registry: Mapping[str, TaskInfo], task_id: str) -> TaskInfo:
+    """The registry entry of ``task_id``; a KeyError naming the known tasks if there is none."""
+    if task_id not in registry:
+        raise KeyError(f"unknown task {task_id!r}; known tasks: {list(registry)} (register it, e.g. with adapt())")
+    return registry[task_id]
+
+
 def resolve_task(
     registry: Mapping[str, TaskInfo], current_task: str | None, obs_shape: tuple[int, ...], task_id: str | None
 ) -> TaskInfo:
     """The task an observation ``[..., n_agents, obs_dim]`` comes from: ``task_id``, else the only task of
     that shape, else ``current_task`` (``set_task``) when it has that shape."""
     if task_id is not None:
-        if task_id not in registry:
-            raise KeyError(f"unknown task {task_id!r}; known tasks: {list(registry)} (register it, e.g. with adapt())")
-        return registry[task_id]
+        return registered_task(registry, task_id)
     shape = tuple(obs_shape[-2:])
     matching = [i for i in registry.values() if (i.layout.n_agents, i.layout.obs_dim) == shape]
     if len(matching) == 1:
