@@ -292,3 +292,19 @@ def test_without_task_rep_the_networks_have_no_z_input():
     q_a, _ = with_z.agent_net(obs, env.layout, th.zeros(2, 32))
     q_b, _ = with_z.agent_net(obs, env.layout, th.ones(2, 32))
     assert not th.allclose(q_a, q_b)
+
+
+def test_agent_id_bits_tell_agents_with_one_observation_apart():
+    """With ``agent_id_bits`` two agents that see the same thing get different Q values; without, the same."""
+    env = MockTeamEnv(n_agents=3)
+    obs, _ = random_obs(env, batch=1, steps=2)
+    same = obs[:, :, :1].expand(-1, -1, 3, -1)  # every agent sees agent 0's observation
+    z = th.zeros(1, 32)
+    q_plain, _ = make_policy(env).agent_net(same, env.layout, z)
+    assert th.allclose(q_plain[:, :, 0], q_plain[:, :, 1]) and th.allclose(q_plain[:, :, 0], q_plain[:, :, 2])
+    net = make_policy(env, agent_id_bits=2).agent_net
+    assert net.agent_ids(3, th.float32).tolist() == [[0, 0], [1, 0], [0, 1]]
+    q_id, _ = net(same, env.layout, z)
+    assert not th.allclose(q_id[:, :, 0], q_id[:, :, 1]) and not th.allclose(q_id[:, :, 1], q_id[:, :, 2])
+    with pytest.raises(ValueError, match="do not fit agent_id_bits=1"):
+        make_policy(env, agent_id_bits=1).agent_net(same, env.layout, z)

@@ -86,6 +86,13 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=("local", "ray"), default="local", help="run locally or as Ray tasks")
     parser.add_argument("--ray-address", help="Ray cluster address (default: start a local Ray)")
     parser.add_argument("--force", action="store_true", help="rerun runs that already finished")
+    parser.add_argument(
+        "--checkpoint-every",
+        type=float,
+        default=600.0,
+        metavar="SECONDS",
+        help="seconds between a run's training checkpoints; the same command continues a killed run from its last one",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -149,6 +156,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from sb3_mattar.benchmark.runs import CHECKPOINT_ENV
     from sb3_mattar.benchmark.suite import finetune_benchmark, rebuild_report, resolve_config, transfer_benchmark
 
     if args.command == "report":
@@ -167,6 +175,10 @@ def _run(args: argparse.Namespace) -> int:
         "model_kwargs": args.model_kwargs,
         "command": args.command_line,
     }
+    if not args.checkpoint_every > 0:
+        raise ValueError(f"--checkpoint-every must be > 0 seconds, got {args.checkpoint_every}")
+    # an environment variable, so that every worker process (local or Ray) sees it
+    os.environ[CHECKPOINT_ENV] = repr(args.checkpoint_every)
     run = {"n_jobs": args.n_jobs, "backend": args.backend, "ray_address": args.ray_address, "force": args.force}
     run["progress"] = not args.no_progress
     if args.command == "transfer":

@@ -22,6 +22,11 @@ from sb3_mattar.benchmark.spec import RunSpec, write_json
 MODEL_FILE = "model.zip"
 TRAINED_FILE = "trained.json"
 PROGRESS_FILE = "progress.json"
+CHECKPOINT_FILE = "checkpoint.zip"
+# Seconds between the training checkpoints of a run; the CLI's --checkpoint-every sets it, so that
+# worker processes (local or Ray) see the same value.
+CHECKPOINT_ENV = "SB3_MATTAR_CHECKPOINT_S"
+DEFAULT_CHECKPOINT_S = 600.0
 METRICS = ("success_rate", "mean_return", "mean_length")
 # Offset of the evaluation envs' seeds, so evaluation never replays the training envs' episodes.
 EVAL_SEED_OFFSET = 100_000
@@ -65,8 +70,9 @@ class LearningCurveCallback(BaseCallback):
         self.eval_time_s += time.perf_counter() - start
 
     def _on_training_start(self) -> None:
-        # The first point is the policy before any update (fine-tuning: the transferred policy).
-        if self.every:
+        # The first point is the policy before any update (fine-tuning: the transferred policy);
+        # a resumed curve (load_state) already has it.
+        if self.every and not self.steps:
             self._record()
             self._next = self.num_timesteps + self.every
 
@@ -84,6 +90,16 @@ class LearningCurveCallback(BaseCallback):
 
     def to_dict(self) -> dict[str, Any]:
         return {"steps": list(self.steps), "success": {t: list(v) for t, v in self.success.items()}}
+
+    def state_dict(self) -> dict[str, Any]:
+        """The curve so far and the callback's counters (for a training checkpoint)."""
+        return {**self.to_dict(), "eval_time_s": self.eval_time_s, "next": self._next}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Continue the curve of :meth:`state_dict` (a resumed run)."""
+        self.steps = list(state["steps"])
+        self.success = {task: list(state["success"][task]) for task in self.tasks}
+        self.eval_time_s, self._next = float(state["eval_time_s"]), int(state["next"])
 
 
 class ProgressFileCallback(BaseCallback):
@@ -170,20 +186,7 @@ def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
     eval_seed = spec.seed + EVAL_SEED_OFFSET
     trained = _load_trained(spec, folder)
     if trained is None:
-        model = new_model(spec.sources, method, spec)
-        curve = LearningCurveCallback(spec.sources, spec.curve_every, spec.curve_episodes, eval_seed)
-        start = time.perf_counter()
-        model.learn(spec.timesteps, callback=CallbackList([curve, ProgressFileCallback(folder, spec.timesteps)]))
-        timing = {"train": time.perf_counter() - start - curve.eval_time_s, "curve_eval": curve.eval_time_s}
-        model.save(os.path.join(folder, MODEL_FILE))
-        # A checkpoint: if adapting or evaluating fails, a rerun starts from the trained model.
-        trained = {
-            "spec": spec.to_dict(),
-            "curve": curve.to_dict(),
-            "timing_s": timing,
-            "num_timesteps": int(model.num_timesteps),
-        }
-        write_json(os.path.join(folder, TRAINED_FILE), trained)
+        model, trained = train_on_sources(spec, method, folder)
     else:
         model = load_model(os.path.join(folder, MODEL_FILE))
     timing = dict(trained["timing_s"])
@@ -207,6 +210,85 @@ def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
         "timing_s": timing,
         "num_timesteps": trained["num_timesteps"],
     }
+
+
+def checkpoint_interval_s() -> float:
+    """Seconds between two training checkpoints: ``$SB3_MATTAR_CHECKPOINT_S``, else 600."""
+    text = os.environ.get(CHECKPOINT_ENV)
+    if text is None:
+        return DEFAULT_CHECKPOINT_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not value > 0:
+        raise ValueError(f"${CHECKPOINT_ENV} must be a number of seconds > 0, got {text!r}")
+    return value
+
+
+def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, dict[str, Any]]:
+    """Train ``method`` on the sources for ``spec.timesteps``, resumably; save the model and ``trained.json``.
+
+    Every :func:`checkpoint_interval_s` seconds ``checkpoint.zip`` gets the whole training state
+    (:meth:`MATTAR.save_checkpoint`: model, optimizer, targets, buffers, counters, RNG states) with
+    the learning curve and the clock so far, written atomically. A rerun after a kill continues from
+    it, so the run loses at most one interval, and its result equals the uninterrupted run's. The
+    checkpoint (the buffers: up to GBs) is removed once the trained model is saved.
+
+    :return: the trained model and the ``trained.json`` content.
+    """
+    from sb3_mattar.mattar.checkpoint import MATTARCheckpointCallback
+
+    path = os.path.join(folder, CHECKPOINT_FILE)
+    curve = LearningCurveCallback(spec.sources, spec.curve_every, spec.curve_episodes, spec.seed + EVAL_SEED_OFFSET)
+    model, saved = _resume_training(spec, path)
+    if model is None:
+        model, saved = new_model(spec.sources, method, spec), {"elapsed_s": 0.0, "resumes": 0}
+    else:
+        curve.load_state(saved["curve"])
+    start = time.perf_counter()
+
+    def run_state() -> dict[str, Any]:
+        elapsed = saved["elapsed_s"] + time.perf_counter() - start
+        return {"spec": spec.to_dict(), "curve": curve.state_dict(), "elapsed_s": elapsed, "resumes": saved["resumes"]}
+
+    checkpoint = MATTARCheckpointCallback(
+        path, save_interval_s=checkpoint_interval_s(), save_on_training_end=False, extra=run_state
+    )
+    remaining = spec.timesteps - model.num_timesteps
+    if remaining > 0:
+        callbacks = CallbackList([curve, ProgressFileCallback(folder, spec.timesteps), checkpoint])
+        model.learn(remaining, callback=callbacks, reset_num_timesteps=model.num_timesteps == 0)
+    state = run_state()
+    trained = {
+        "spec": spec.to_dict(),
+        "curve": curve.to_dict(),
+        "timing_s": {"train": state["elapsed_s"] - curve.eval_time_s, "curve_eval": curve.eval_time_s},
+        "num_timesteps": int(model.num_timesteps),
+        "n_updates": int(model._n_updates),
+        "buffer_episodes": {task: len(model.get_task_buffer(task)) for task in spec.sources},
+        "resumes": state["resumes"],
+    }
+    model.save(os.path.join(folder, MODEL_FILE))
+    # if adapting or evaluating fails, a rerun starts from the trained model
+    write_json(os.path.join(folder, TRAINED_FILE), trained)
+    if os.path.exists(path):
+        os.remove(path)
+    return model, trained
+
+
+def _resume_training(spec: RunSpec, path: str) -> tuple[Any, dict[str, Any]]:
+    """The model and run state of the training checkpoint at ``path`` when it is this spec's, else ``(None, {})``."""
+    from sb3_mattar.mattar.mattar import MATTAR
+
+    if not os.path.exists(path):
+        return None, {}
+    model = MATTAR.load_checkpoint(path, env=list(spec.sources))
+    saved = dict(model.checkpoint_extra or {})
+    if saved.get("spec") != spec.to_dict():
+        return None, {}  # another spec's: trained anew, the checkpoint is overwritten
+    saved["resumes"] = int(saved["resumes"]) + 1
+    return model, saved
 
 
 def _load_trained(spec: RunSpec, folder: str) -> dict[str, Any] | None:

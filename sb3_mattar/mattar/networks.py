@@ -214,6 +214,8 @@ class AgentNetwork(nn.Module):
     :param hidden_dim: GRU hidden size.
     :param attn_dim: query / key size of the attention, over all heads.
     :param n_heads: attention heads.
+    :param agent_id_bits: width of the binary agent index appended to the own token (the authors'
+        4 bits); 0 for none. Teams of up to ``2 ** agent_id_bits`` agents.
     """
 
     def __init__(
@@ -224,10 +226,13 @@ class AgentNetwork(nn.Module):
         hidden_dim: int = 64,
         attn_dim: int = 64,
         n_heads: int = 1,
+        agent_id_bits: int = 0,
     ) -> None:
         super().__init__()
         self.z_dim, self.hidden_dim, self.n_heads = z_dim, hidden_dim, n_heads
-        self.own = nn.Sequential(nn.Linear(layout.own_width + layout.obs_global, embed_dim), nn.ReLU())
+        self.agent_id_bits = agent_id_bits
+        own_in = layout.own_width + layout.obs_global + agent_id_bits
+        self.own = nn.Sequential(nn.Linear(own_in, embed_dim), nn.ReLU())
         self.has_entities = len(layout.obs_groups) > 0
         if self.has_entities:
             self.entities = EntityEmbedding(layout.obs_groups, embed_dim)
@@ -239,6 +244,16 @@ class AgentNetwork(nn.Module):
         if self.target_group is not None:
             # a target's Q reads the target's entity embedding (the same MLP of its type)
             self.target_head = CondMLP([embed_dim, hidden_dim, z_dim], hidden_dim, 1)
+
+    def agent_ids(self, n_agents: int, dtype: th.dtype) -> th.Tensor:
+        """``[n_agents, agent_id_bits]``: agent i's index in binary, lowest bit first."""
+        if n_agents > 2**self.agent_id_bits:
+            raise ValueError(
+                f"{n_agents} agents do not fit agent_id_bits={self.agent_id_bits} (at most {2**self.agent_id_bits})"
+            )
+        index = th.arange(n_agents, device=self.gru.weight_hh_l0.device)
+        bits = th.arange(self.agent_id_bits, device=index.device)
+        return ((index[:, None] >> bits) & 1).to(dtype)
 
     def initial_state(self, n: int) -> th.Tensor:
         """GRU state of ``n`` agents at the start of an episode: ``[1, n, hidden_dim]``."""
@@ -258,7 +273,10 @@ class AgentNetwork(nn.Module):
         b, t, n, _ = obs.shape
         own, groups, glob = _contiguous_split(layout.split_obs(obs))
         z = z.contiguous() if z is not None else None
-        e_own = self.own(th.cat([own, glob], dim=-1) if layout.obs_global else own)
+        own_in = [own, glob] if layout.obs_global else [own]
+        if self.agent_id_bits:
+            own_in.append(self.agent_ids(n, own.dtype).expand(b, t, n, self.agent_id_bits))
+        e_own = self.own(th.cat(own_in, dim=-1) if len(own_in) > 1 else own)
         z_seq = z[:, None, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T and agents
         x = self.gru_in.parts[0](e_own)
         emb = None

@@ -39,6 +39,8 @@ class PINPolicy(BasePolicy):
     :param hypernet_dim: hidden size of the mixer's hypernetworks, state embeddings and state attention.
     :param attn_dim: query / key size of both attentions, over all heads.
     :param n_heads: heads of both attentions.
+    :param agent_id_bits: width of the binary agent index in the agent network's input (0: none;
+        the authors use 4). Lets agents break ties by index, e.g. who yields when two want one cell.
     :param optimizer_class: optimizer; Adam as EPyMARL's QMIX (pymarl's original uses
         ``th.optim.RMSprop``, which gets pymarl's ``alpha=0.99, eps=1e-5`` unless given other kwargs).
     :param optimizer_kwargs: optimizer arguments other than the learning rate.
@@ -58,6 +60,7 @@ class PINPolicy(BasePolicy):
         hypernet_dim: int = 64,
         attn_dim: int = 64,
         n_heads: int = 1,
+        agent_id_bits: int = 0,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
@@ -77,9 +80,10 @@ class PINPolicy(BasePolicy):
             "hypernet_dim": hypernet_dim,
             "attn_dim": attn_dim,
             "n_heads": n_heads,
+            "agent_id_bits": agent_id_bits,
         }
         attention = {"attn_dim": attn_dim, "n_heads": n_heads}
-        self.agent_net = AgentNetwork(self.layout, self.z_dim, embed_dim, hidden_dim, **attention)
+        self.agent_net = AgentNetwork(self.layout, self.z_dim, embed_dim, hidden_dim, **attention, agent_id_bits=agent_id_bits)
         self.mixer = AttentionMixer(self.layout, self.z_dim, mixing_embed_dim, hypernet_dim, **attention)
         self.agent_net_target = copy.deepcopy(self.agent_net)
         self.mixer_target = copy.deepcopy(self.mixer)

@@ -1,0 +1,111 @@
+"""A benchmark run killed mid-training and started again ends as the uninterrupted run does (issue 14)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from sb3_mattar.benchmark.runs import CHECKPOINT_ENV, CHECKPOINT_FILE, TRAINED_FILE, checkpoint_interval_s, transfer_run
+from sb3_mattar.benchmark.spec import RunSpec
+from sb3_mattar.mattar.mattar import MATTAR
+
+SPEC = {
+    "kind": "transfer",
+    "family": "spread",
+    "method": "mattar",
+    "seed": 0,
+    "sources": ["mattar/Spread-2-v0", "mattar/Spread-3-v0"],
+    "unseen": ["mattar/Spread-4-v0"],
+    "timesteps": 3_000,
+    "adapt_steps": 200,
+    "eval_episodes": 2,
+    "curve_every": 1_000,
+    "curve_episodes": 2,
+    "model_kwargs": {
+        "n_envs": 2,
+        "batch_size": 4,
+        "buffer_size": 100,
+        "exploration_steps": 1_000,
+        "target_update_interval": 10,
+        "phase1_kwargs": {"steps": 200, "updates": 5, "batch_size": 32},
+        "transfer_kwargs": {"updates": 5},
+    },
+}
+
+_CHILD = """
+import json, sys
+from sb3_mattar.benchmark.runs import transfer_run
+from sb3_mattar.benchmark.spec import RunSpec
+transfer_run(RunSpec(**json.loads(sys.argv[1])), sys.argv[2])
+"""
+
+
+def _trained(folder) -> dict:
+    with open(os.path.join(folder, TRAINED_FILE)) as f:
+        return json.load(f)
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
+    spec = RunSpec(**SPEC)
+    killed, reference = str(tmp_path / "killed"), str(tmp_path / "reference")
+    os.makedirs(killed)
+    # a checkpoint at every rollout start: the kill below lands between two of them
+    env = {**os.environ, CHECKPOINT_ENV: "0.001", "OMP_NUM_THREADS": "1"}
+    env["PYTHONPATH"] = os.pathsep.join([os.getcwd(), *sys.path])
+    child = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, json.dumps(spec.to_dict()), killed], env=env, stderr=subprocess.PIPE
+    )
+    checkpoint = os.path.join(killed, CHECKPOINT_FILE)
+    try:
+        monkeypatch.setenv(CHECKPOINT_ENV, "0.001")
+        expected = transfer_run(spec, reference)  # the uninterrupted run, while the child trains
+        deadline = time.monotonic() + 300
+        while not (os.path.exists(checkpoint) and MATTAR.load_checkpoint(checkpoint).num_timesteps >= 1_000):
+            assert child.poll() is None, child.stderr.read().decode()
+            assert time.monotonic() < deadline, "the child never got 1000 steps into training"
+            time.sleep(0.05)
+        os.kill(child.pid, signal.SIGKILL)
+    finally:
+        child.wait()
+    assert child.returncode == -signal.SIGKILL
+    assert not os.path.exists(os.path.join(killed, TRAINED_FILE)), "killed after training: nothing to resume"
+    steps_at_kill = MATTAR.load_checkpoint(checkpoint).num_timesteps
+    assert 1_000 <= steps_at_kill < spec.timesteps
+
+    resumed = transfer_run(spec, killed)
+    got, want = _trained(killed), _trained(reference)
+    assert got["resumes"] == 1 and want["resumes"] == 0
+    for key in ("num_timesteps", "n_updates", "buffer_episodes", "curve"):
+        assert got[key] == want[key], key
+    assert want["n_updates"] > 0 and sum(want["buffer_episodes"].values()) > 0
+    # the same trained policy: the same mu and the same evaluation
+    assert resumed["eval"] == expected["eval"]
+    assert resumed["task_reps"] == expected["task_reps"]
+    assert not os.path.exists(checkpoint), "the checkpoint (buffers) is removed once the model is saved"
+
+
+def test_checkpoint_of_another_spec_is_not_resumed(tmp_path, monkeypatch):
+    monkeypatch.setenv(CHECKPOINT_ENV, "0.001")
+    folder = str(tmp_path / "run")
+    short = RunSpec(**{**SPEC, "timesteps": 600, "unseen": []})
+    model = MATTAR("PINPolicy", short.sources, seed=0, **short.model_kwargs)
+    model.learn(300)
+    os.makedirs(folder)
+    model.save_checkpoint(os.path.join(folder, CHECKPOINT_FILE), extra={"spec": {"other": 1}, "resumes": 0})
+    transfer_run(short, folder)
+    assert _trained(folder)["resumes"] == 0 and _trained(folder)["num_timesteps"] >= 600
+
+
+@pytest.mark.parametrize("text", ["0", "-3", "soon"])
+def test_checkpoint_interval_must_be_positive_seconds(monkeypatch, text):
+    monkeypatch.setenv(CHECKPOINT_ENV, text)
+    with pytest.raises(ValueError, match="seconds > 0"):
+        checkpoint_interval_s()
+    monkeypatch.delenv(CHECKPOINT_ENV)
+    assert checkpoint_interval_s() == 600.0
