@@ -224,3 +224,26 @@ def test_resume_after_sigkill(tmp_path):
     assert reference._n_updates > 0
     assert_same_run(reference, resumed)
     assert [len(resumed.get_task_buffer(t)) for t in TASKS] == [len(reference.get_task_buffer(t)) for t in TASKS]
+
+
+def test_previous_actions_survive_a_checkpoint(tmp_path):
+    """With ``last_action`` the running episodes' recurrent states hold the previous actions: a resumed
+    run still repeats the uninterrupted one."""
+    kwargs = {"policy_kwargs": {"last_action": True}, "use_task_rep": False}
+    reference = new_model(**kwargs)
+    reference.learn(600)
+    path = tmp_path / "ckpt.zip"
+    first = new_model(**kwargs)
+    first.learn(300, callback=MATTARCheckpointCallback(path, save_freq=10**9))
+    states = [runner.hidden for runner in first._runners.values()]
+    assert all(h.shape[-1] == first.policy.agent_net.hidden_dim + 1 for h in states)
+    assert max(h[..., -1].max() for h in states) >= 1  # a running episode's previous action
+    resumed = MATTAR.load_checkpoint(path)
+    assert resumed.policy.agent_net.last_action
+    resumed.learn(600 - resumed.num_timesteps, reset_num_timesteps=False)
+    assert_same_run(reference, resumed)
+    # predict() hands the same state back and forth
+    obs = reference._runners[TASKS[0]].last_obs
+    actions, state = reference.predict(obs, None, deterministic=True, task_id=TASKS[0])
+    assert state.shape[-1] == reference.policy.agent_net.state_dim
+    np.testing.assert_array_equal(state[..., -1], actions + 1)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch as th
 from conftest import MockTeamEnv
+from torch import nn
 
 from sb3_mattar.common.layout import EntityGroup, EntityLayout
 from sb3_mattar.mattar.networks import EntityAttention, EntityEmbedding
@@ -308,3 +309,51 @@ def test_agent_id_bits_tell_agents_with_one_observation_apart():
     assert not th.allclose(q_id[:, :, 0], q_id[:, :, 1]) and not th.allclose(q_id[:, :, 1], q_id[:, :, 2])
     with pytest.raises(ValueError, match="do not fit agent_id_bits=1"):
         make_policy(env, agent_id_bits=1).agent_net(same, env.layout, z)
+
+
+def test_last_action_lookup_equals_a_one_hot_input():
+    """The previous action's embedding row is the one-hot input's column block of a plain first layer."""
+    env = MockTeamEnv(n_agents=3, n_enemies=2)
+    net = make_policy(env, last_action=True).agent_net
+    obs, _ = random_obs(env, batch=2, steps=4)
+    codes = th.randint(0, env.layout.n_actions + 1, obs.shape[:3])  # basic and target actions, and "none"
+    own = obs[..., : env.layout.own_width]
+    n_basic = env.layout.n_basic_actions
+    one_hot = nn.functional.one_hot(codes.clamp(max=n_basic + 1), n_basic + 2)[..., 1:].float()  # none: all zeros
+    plain = nn.Linear(own.shape[-1] + n_basic + 1, net.own[0].out_features)
+    with th.no_grad():
+        plain.weight.copy_(th.cat([net.own[0].weight, net.last_action_embed.weight[1:].T], dim=1))
+        plain.bias.copy_(net.own[0].bias)
+    e_plain = th.relu(plain(th.cat([own, one_hot], dim=-1)))
+    e_net = th.relu(net.own[0](own) + net.last_action_embed(codes.clamp(max=n_basic + 1)))
+    assert th.allclose(e_plain, e_net, atol=1e-6)
+    # and the previous action changes the Q values of an unchanged observation
+    q_none, _ = net(obs, env.layout, th.zeros(2, 32))
+    q_prev, _ = net(obs, env.layout, th.zeros(2, 32), prev_actions=th.full(obs.shape[:3], 2))
+    assert not th.allclose(q_none, q_prev)
+
+
+@pytest.mark.parametrize("n_enemies", [0, 2])
+def test_acting_with_last_action_matches_the_training_pass(n_enemies):
+    """act() carries the previous action in the recurrent state; the training pass rebuilds it from the
+    stored actions: the two give the same Q values at every step."""
+    env = MockTeamEnv(n_agents=3, n_enemies=n_enemies)
+    policy = make_policy(env, last_action=True)
+    net = policy.agent_net
+    obs, _ = random_obs(env, batch=4, steps=6)
+    avail = th.ones(4, env.n_agents, env.layout.n_actions, dtype=th.bool)
+    z = th.randn(4, policy.z_dim)
+    state = net.initial_state(4 * env.n_agents)
+    assert state.shape[-1] == net.hidden_dim + 1 and net.split_state(state)[1].eq(0).all()
+    rng = np.random.default_rng(0)
+    actions, q_steps = [], []
+    for t in range(obs.shape[1]):
+        gru, prev = net.split_state(state)
+        q_steps.append(net(obs[:, t : t + 1], env.layout, z, gru, prev.view(4, 1, -1))[0])
+        a, state = policy.act(obs[:, t], avail, env.layout, z, state, epsilon=0.5, rng=rng)
+        assert net.split_state(state)[1].tolist() == (a.reshape(-1) + 1).tolist()
+        actions.append(th.as_tensor(a))
+    taken = th.stack(actions, dim=1)  # [B, T, n]
+    prev_seq = net.previous_actions(taken[:, :-1])  # the codes at steps 0..T-1
+    q_seq, _ = net(obs, env.layout, z, prev_actions=prev_seq)
+    assert th.allclose(th.cat(q_steps, dim=1), q_seq, atol=1e-5)

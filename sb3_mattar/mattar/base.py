@@ -199,13 +199,14 @@ class TeamAlgorithm(BaseAlgorithm):
     ) -> tuple[np.ndarray, np.ndarray]:
         """Team actions for a TeamEnv observation (single ``[n_agents, ...]`` or batched ``[N, n_agents, ...]``).
 
-        Actions respect ``action_mask``. ``state`` is the GRU state ``[N, n_agents, hidden]`` returned
-        by the previous call (None at the start); ``episode_start`` resets it per env. The task's z
+        Actions respect ``action_mask``. ``state`` is the recurrent state ``[N, n_agents, state_dim]``
+        (the GRU state, then the previous action with ``last_action``) returned by the previous call
+        (None at the start); ``episode_start`` resets it per env. The task's z
         comes from the registry (``task_id``, or the task the observation shape identifies, or
         ``set_task``); ``z`` overrides it. ``deterministic=False`` explores with
         ``exploration_final_eps``.
 
-        :return: ``(actions [n_agents] or [N, n_agents], next GRU state [N, n_agents, hidden])``
+        :return: ``(actions [n_agents] or [N, n_agents], next recurrent state [N, n_agents, state_dim])``
         """
         if not isinstance(observation, dict) or "obs" not in observation or "action_mask" not in observation:
             raise ValueError(

@@ -32,7 +32,7 @@ def act(
     ``deterministic=False`` explores with the model's ``exploration_final_eps``.
     """
     n = obs.shape[0]
-    hidden = hidden_from_state(state, n, layout.n_agents, model.policy.agent_net.hidden_dim, episode_start, model.device)
+    hidden = hidden_from_state(state, n, layout.n_agents, model.policy.agent_net.state_dim, episode_start, model.device)
     actions, hidden = model.policy.act(
         th.as_tensor(obs, dtype=th.float32, device=model.device),
         th.as_tensor(mask, device=model.device),
@@ -77,8 +77,8 @@ def hidden_from_state(
     episode_start: np.ndarray | None,
     device: th.device | str,
 ) -> th.Tensor:
-    """The GRU input state ``[1, n * n_agents, hidden_dim]`` from ``predict``'s ``state`` (None: zeros),
-    zeroed where an episode starts."""
+    """The recurrent input state ``[1, n * n_agents, hidden_dim]`` (``hidden_dim``: the network's
+    ``state_dim``) from ``predict``'s ``state`` (None: zeros), zeroed where an episode starts."""
     if state is None:
         hidden = np.zeros((n, n_agents, hidden_dim), dtype=np.float32)
     else:

@@ -415,11 +415,13 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         policy = self.policy
         obs, state, avail = (x.to(self.device) for x in (batch.obs, batch.state, batch.avail))
         actions, reward, terminated, filled = (x.to(self.device) for x in batch[3:])
-        q, _ = policy.agent_net(obs, layout, z)  # [B, T+1, n, A], online over the whole sequence
+        # the previous action of every step, for a network that reads it (None: not computed)
+        prev = policy.agent_net.previous_actions(actions) if policy.agent_net.last_action else None
+        q, _ = policy.agent_net(obs, layout, z, prev_actions=prev)  # [B, T+1, n, A], online over the whole sequence
         q_taken = q[:, :-1].gather(-1, actions.unsqueeze(-1)).squeeze(-1)
         q_tot = policy.mixer(q_taken, state[:, :-1], layout, z)
         with th.no_grad():
-            q_target, _ = policy.agent_net_target(obs, layout, z)
+            q_target, _ = policy.agent_net_target(obs, layout, z, prev_actions=prev)
             # double Q: the online network picks the next action among the available ones
             next_actions = q[:, 1:].detach().masked_fill(~avail[:, 1:], MASKED_LOGIT).argmax(-1, keepdim=True)
             q_next = q_target[:, 1:].gather(-1, next_actions).squeeze(-1)

@@ -216,6 +216,10 @@ class AgentNetwork(nn.Module):
     :param n_heads: attention heads.
     :param agent_id_bits: width of the binary agent index appended to the own token (the authors'
         4 bits); 0 for none. Teams of up to ``2 ** agent_id_bits`` agents.
+    :param last_action: also read the agent's previous action (pymarl's ``obs_last_action``): its
+        basic action, or "acted on a target", one-hot, nothing at an episode's first step. The
+        recurrent state then carries it (:meth:`split_state`). Lets an agent see that its move
+        failed, e.g. when two agents block each other.
     """
 
     def __init__(
@@ -227,12 +231,18 @@ class AgentNetwork(nn.Module):
         attn_dim: int = 64,
         n_heads: int = 1,
         agent_id_bits: int = 0,
+        last_action: bool = False,
     ) -> None:
         super().__init__()
         self.z_dim, self.hidden_dim, self.n_heads = z_dim, hidden_dim, n_heads
-        self.agent_id_bits = agent_id_bits
+        self.agent_id_bits, self.last_action = agent_id_bits, last_action
+        self.n_basic_actions = layout.n_basic_actions
         own_in = layout.own_width + layout.obs_global + agent_id_bits
         self.own = nn.Sequential(nn.Linear(own_in, embed_dim), nn.ReLU())
+        if last_action:
+            # the one-hot previous action's columns of the own token's first layer, as a look-up:
+            # row 0 (no previous action) stays zero, rows 1..A the basic actions, A+1 any target action
+            self.last_action_embed = nn.Embedding(layout.n_basic_actions + 2, embed_dim, padding_idx=0)
         self.has_entities = len(layout.obs_groups) > 0
         if self.has_entities:
             self.entities = EntityEmbedding(layout.obs_groups, embed_dim)
@@ -255,12 +265,42 @@ class AgentNetwork(nn.Module):
         bits = th.arange(self.agent_id_bits, device=index.device)
         return ((index[:, None] >> bits) & 1).to(dtype)
 
+    @property
+    def state_dim(self) -> int:
+        """Width of an agent's recurrent state: the GRU state, then the previous action with ``last_action``."""
+        return self.hidden_dim + int(self.last_action)
+
     def initial_state(self, n: int) -> th.Tensor:
-        """GRU state of ``n`` agents at the start of an episode: ``[1, n, hidden_dim]``."""
-        return th.zeros(1, n, self.hidden_dim, device=self.gru.weight_hh_l0.device)
+        """Recurrent state of ``n`` agents at the start of an episode (zeros): ``[1, n, state_dim]``."""
+        return th.zeros(1, n, self.state_dim, device=self.gru.weight_hh_l0.device)
+
+    def split_state(self, state: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+        """``(GRU state [1, n, hidden_dim], previous action code [n] or None)`` of a recurrent state.
+
+        The code is 0 before an episode's first action (a zeroed state), else the action + 1.
+        """
+        if not self.last_action:
+            return state, None
+        return state[..., : self.hidden_dim].contiguous(), state[0, :, self.hidden_dim].round().long()
+
+    def join_state(self, hidden: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """The recurrent state after the agents took ``actions`` (``[n]`` int): GRU state + action code."""
+        if not self.last_action:
+            return hidden
+        return th.cat([hidden, (actions.to(hidden.dtype) + 1.0).view(1, -1, 1)], dim=-1)
+
+    @staticmethod
+    def previous_actions(actions: th.Tensor) -> th.Tensor:
+        """Previous action codes ``[B, T+1, n]`` for a batch of whole episodes' actions ``[B, T, n]``."""
+        return nn.functional.pad(actions + 1, (0, 0, 1, 0))
 
     def forward(
-        self, obs: th.Tensor, layout: EntityLayout, z: th.Tensor | None, hidden: th.Tensor | None = None
+        self,
+        obs: th.Tensor,
+        layout: EntityLayout,
+        z: th.Tensor | None,
+        hidden: th.Tensor | None = None,
+        prev_actions: th.Tensor | None = None,
     ) -> tuple[th.Tensor, th.Tensor]:
         """Q values of every action for a batch of sequences.
 
@@ -268,6 +308,8 @@ class AgentNetwork(nn.Module):
         :param layout: the task's layout (how to split ``obs``).
         :param z: ``[B, z_dim]`` task representation per sequence, or None without z.
         :param hidden: GRU state ``[1, B * n_agents, hidden_dim]`` (zeros when None).
+        :param prev_actions: with ``last_action``, the previous action codes ``[B, T, n_agents]``
+            (0: none, else action + 1; :meth:`previous_actions`); None: none at any step.
         :return: ``(q [B, T, n_agents, n_actions], hidden [1, B * n_agents, hidden_dim])``
         """
         b, t, n, _ = obs.shape
@@ -276,7 +318,11 @@ class AgentNetwork(nn.Module):
         own_in = [own, glob] if layout.obs_global else [own]
         if self.agent_id_bits:
             own_in.append(self.agent_ids(n, own.dtype).expand(b, t, n, self.agent_id_bits))
-        e_own = self.own(th.cat(own_in, dim=-1) if len(own_in) > 1 else own)
+        e_own = self.own[0](th.cat(own_in, dim=-1) if len(own_in) > 1 else own)
+        if self.last_action:
+            codes = th.zeros(b, t, n, dtype=th.long, device=obs.device) if prev_actions is None else prev_actions
+            e_own = e_own + self.last_action_embed(codes.clamp(max=self.n_basic_actions + 1))
+        e_own = th.relu(e_own)
         z_seq = z[:, None, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T and agents
         x = self.gru_in.parts[0](e_own)
         emb = None

@@ -61,6 +61,7 @@ class PINPolicy(BasePolicy):
         attn_dim: int = 64,
         n_heads: int = 1,
         agent_id_bits: int = 0,
+        last_action: bool = False,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
@@ -81,9 +82,11 @@ class PINPolicy(BasePolicy):
             "attn_dim": attn_dim,
             "n_heads": n_heads,
             "agent_id_bits": agent_id_bits,
+            "last_action": last_action,
         }
         attention = {"attn_dim": attn_dim, "n_heads": n_heads}
-        self.agent_net = AgentNetwork(self.layout, self.z_dim, embed_dim, hidden_dim, **attention, agent_id_bits=agent_id_bits)
+        inputs = {"agent_id_bits": agent_id_bits, "last_action": last_action}
+        self.agent_net = AgentNetwork(self.layout, self.z_dim, embed_dim, hidden_dim, **attention, **inputs)
         self.mixer = AttentionMixer(self.layout, self.z_dim, mixing_embed_dim, hypernet_dim, **attention)
         self.agent_net_target = copy.deepcopy(self.agent_net)
         self.mixer_target = copy.deepcopy(self.mixer)
@@ -150,12 +153,15 @@ class PINPolicy(BasePolicy):
         :param avail: ``[n_envs, n_agents, n_actions]`` bool.
         :param layout: the task's layout.
         :param z: ``[n_envs, z_dim]`` or None.
-        :param hidden: ``[1, n_envs * n_agents, hidden_dim]``.
+        :param hidden: recurrent state ``[1, n_envs * n_agents, state_dim]`` (zeros at an episode's start;
+            :meth:`AgentNetwork.initial_state`).
         :param epsilon: probability of a uniformly random available action per agent.
         :param rng: random generator for exploration (needed when ``epsilon > 0``).
-        :return: ``(actions [n_envs, n_agents] int64, next hidden)``
+        :return: ``(actions [n_envs, n_agents] int64, next recurrent state)``
         """
-        q, hidden = self.agent_net(obs.unsqueeze(1), layout, z, hidden)
+        gru_state, prev = self.agent_net.split_state(hidden)
+        prev = prev.view(obs.shape[0], 1, -1) if prev is not None else None
+        q, gru_state = self.agent_net(obs.unsqueeze(1), layout, z, gru_state, prev_actions=prev)
         q = q.squeeze(1).masked_fill(~avail, MASKED_LOGIT)
         actions = q.argmax(dim=-1).cpu().numpy()
         if epsilon > 0.0:
@@ -163,7 +169,9 @@ class PINPolicy(BasePolicy):
             random_actions = sample_masked_actions(avail.cpu().numpy(), rng)
             explore = rng.random(actions.shape) < epsilon
             actions = np.where(explore, random_actions, actions)
-        return actions, hidden
+        if self.agent_net.last_action:
+            gru_state = self.agent_net.join_state(gru_state, th.as_tensor(actions.reshape(-1), device=gru_state.device))
+        return actions, gru_state
 
     def forward(self, *args, **kwargs):  # pragma: no cover - acting goes through act() / MATTAR.predict
         raise NotImplementedError("use PINPolicy.act() or MATTAR.predict()")
