@@ -7,8 +7,9 @@ largest weight is on a source nearest in team size (3: 2 or 4; 5: 4; 6: 7; 8: 7 
 
     python benchmarks/phase1_checkpoints.py                       # checkpoints 200 ... 2000
     python benchmarks/phase1_checkpoints.py --checkpoints 100 200 --updates 200
+    python benchmarks/phase1_checkpoints.py --seed 1             # other data, z and initial weights
 
-Writes ``benchmarks/results/phase1_checkpoints.json``.
+Writes ``benchmarks/results/phase1_checkpoints.json`` (seed 0) or ``phase1_checkpoints_seed<k>.json``.
 """
 
 from __future__ import annotations
@@ -53,28 +54,42 @@ def main() -> None:
     parser.add_argument("--checkpoints", nargs="+", type=int, default=[200, 300, 400, 500, 700, 1000, 1500, 2000])
     parser.add_argument("--steps", type=int, default=50_000, help="random-policy steps per source and per unseen task")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "phase1_checkpoints.json"))
+    parser.add_argument("--seed", type=int, default=0, help="seeds the data, the z and the explainer's initial weights")
+    parser.add_argument("--out", default=None, help="JSON file (default: results/phase1_checkpoints[_seed<k>].json)")
     args = parser.parse_args()
+    name = "phase1_checkpoints.json" if args.seed == 0 else f"phase1_checkpoints_seed{args.seed}.json"
+    args.out = args.out or os.path.join(os.path.dirname(__file__), "results", name)
+    seed = args.seed * 1000  # seed 0 keeps the data of the first measurement
     ids = [f"mattar/Spread-{n}-v0" for n in SOURCES]
     with torch_threads(args.threads):
         data = {
-            k: collect_random_transitions(make_team_vec_env(k, n_envs=8), args.steps, seed=i, task_id=k)
+            k: collect_random_transitions(make_team_vec_env(k, n_envs=8), args.steps, seed=seed + i, task_id=k)
             for i, k in enumerate(ids)
         }
         held_out = {
-            k: collect_random_transitions(make_team_vec_env(k, n_envs=8), 4096, seed=500 + i, task_id=k)
+            k: collect_random_transitions(make_team_vec_env(k, n_envs=8), 4096, seed=seed + 500 + i, task_id=k)
             for i, k in enumerate(ids)
         }
-        zs = dict(zip(ids, orthonormal_representations(len(ids), 32, seed=0), strict=True))
-        th.manual_seed(0)
+        zs = dict(zip(ids, orthonormal_representations(len(ids), 32, seed=args.seed), strict=True))
+        th.manual_seed(args.seed)
         explainer = RepresentationExplainer(data[ids[0]].layout, task_rep_dim=32)
         checkpoints = _Checkpoints(explainer, args.checkpoints)
         history = train_explainer(
-            explainer, data, zs, n_updates=args.updates, seed=0, logger=checkpoints, eval_data=held_out, eval_interval=100
+            explainer,
+            data,
+            zs,
+            n_updates=args.updates,
+            seed=args.seed,
+            logger=checkpoints,
+            eval_data=held_out,
+            eval_interval=100,
         )
         unseen = {
             n: collect_random_transitions(
-                make_team_vec_env(f"mattar/Spread-{n}-v0", n_envs=8), args.steps, seed=100 + n, task_id=f"mattar/Spread-{n}-v0"
+                make_team_vec_env(f"mattar/Spread-{n}-v0", n_envs=8),
+                args.steps,
+                seed=seed + 100 + n,
+                task_id=f"mattar/Spread-{n}-v0",
             )
             for n in NEAREST
         }
@@ -84,7 +99,7 @@ def main() -> None:
             row = {}
             for n, new in unseen.items():
                 start = time.perf_counter()
-                rep = infer_task_representation(explainer, new, zs, source_data=held_out, seed=0)
+                rep = infer_task_representation(explainer, new, zs, source_data=held_out, seed=args.seed)
                 top = int(rep.top(1)[0][0].split("-")[1])
                 row[str(n)] = {
                     "weights": rep.weights,
