@@ -30,7 +30,7 @@ from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buf
 from sb3_mattar.mattar.hyperparameters import validate_learner
 from sb3_mattar.mattar.losses import masked_td_loss, td_targets
 from sb3_mattar.mattar.networks import MASKED_LOGIT
-from sb3_mattar.mattar.policies import PINPolicy
+from sb3_mattar.mattar.policies import PINPolicy, with_pin_defaults
 from sb3_mattar.mattar.rollout import TaskRunner, collect_rollout, group_by_layout, log_rollouts
 from sb3_mattar.mattar.task_registry import source_representation
 
@@ -51,7 +51,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
     Defaults follow pymarl's QMIX: gamma 0.99, batch 32 episodes, buffer 5000 episodes, lr 5e-4
     (Adam, as EPyMARL; pymarl's RMSprop: ``policy_kwargs=dict(optimizer_class=th.optim.RMSprop)``),
     grad-norm clip 10, target update every 200 episodes (over all tasks), epsilon 1.0 -> 0.05 over
-    50k steps, 8 parallel envs per task.
+    50k steps, 8 parallel envs per task, and the agents read their previous actions (pymarl's
+    ``obs_last_action``; ``policy_kwargs=dict(last_action=False)`` turns it off).
 
     :param policy: ``"PINPolicy"`` or a policy class.
     :param env: the source task(s): one env id / TeamEnv / PettingZoo ParallelEnv / VecEnv, or a list.
@@ -125,7 +126,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
             obs_dtype,
             vec_env_cls,
             env_kwargs,
-            policy_kwargs,
+            with_pin_defaults(policy, policy_kwargs),
             stats_window_size,
             tensorboard_log,
             verbose,
