@@ -109,3 +109,28 @@ def test_checkpoint_interval_must_be_positive_seconds(monkeypatch, text):
         checkpoint_interval_s()
     monkeypatch.delenv(CHECKPOINT_ENV)
     assert checkpoint_interval_s() == 600.0
+
+
+def test_stop_when_solved_ends_training_early(tmp_path, monkeypatch):
+    """Every source at the level in two curve points in a row ends the training (here: a stub evaluation
+    that reports success 1 from the second point on)."""
+    import sb3_mattar.benchmark.runs as runs
+
+    calls = []
+
+    def fake_evaluate(model, task, n_episodes, seed, z=None):
+        calls.append(model.num_timesteps)
+        return {"success_rate": float(model.num_timesteps > 0), "mean_return": 0.0, "mean_length": 1.0}
+
+    monkeypatch.setattr(runs, "evaluate_task", fake_evaluate)
+    spec = RunSpec(**{**SPEC, "method": "no_task_rep", "unseen": [], "timesteps": 20_000, "stop_when_solved": 0.9})
+    model, trained = runs.train_on_sources(spec, runs.get_method("no_task_rep"), str(tmp_path))
+    steps = trained["curve"]["steps"]
+    assert trained["stopped_when_solved"] and len(steps) == 3 and steps[0] == 0
+    assert 2_000 <= model.num_timesteps < 3_000  # the second point past 0 is at 2000 steps
+    with pytest.raises(ValueError, match="stop_when_solved must be a success rate"):
+        RunSpec(**{**SPEC, "stop_when_solved": 1.5})
+    with pytest.raises(ValueError, match="curve_every > 0"):
+        RunSpec(**{**SPEC, "stop_when_solved": 0.9, "curve_every": 0})
+    # a spec without the option keeps the dict of the runs made before it
+    assert "stop_when_solved" not in RunSpec(**SPEC).to_dict()

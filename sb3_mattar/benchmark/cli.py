@@ -127,6 +127,13 @@ def make_parser() -> argparse.ArgumentParser:
     _common(transfer)
     transfer.add_argument("--unseen", nargs="+", help="unseen tasks: sizes, names or full ids (default: the family's)")
     transfer.add_argument("--methods", nargs="+", choices=sorted(METHODS), help="table rows (default: all three)")
+    transfer.add_argument(
+        "--stop-when-solved",
+        type=float,
+        metavar="LEVEL",
+        help="end a run's training once every source's success is >= LEVEL at two learning-curve points in a row "
+        "(default: train the full --timesteps)",
+    )
     finetune = sub.add_parser(
         "finetune",
         help="fine-tune the transferred policy vs learning from scratch",
@@ -182,7 +189,7 @@ def _run(args: argparse.Namespace) -> int:
     run = {"n_jobs": args.n_jobs, "backend": args.backend, "ray_address": args.ray_address, "force": args.force}
     run["progress"] = not args.no_progress
     if args.command == "transfer":
-        config = resolve_config(**common, unseen=args.unseen, methods=args.methods)
+        config = resolve_config(**common, unseen=args.unseen, methods=args.methods, stop_when_solved=args.stop_when_solved)
         transfer_benchmark(args.out, config, **run)
         report_file = os.path.join(args.out, "report.md")
     else:

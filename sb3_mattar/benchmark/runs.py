@@ -52,11 +52,14 @@ class LearningCurveCallback(BaseCallback):
     :param every: env steps between two points (0: no curve).
     :param n_episodes: episodes per task per point.
     :param seed: seed of the evaluation envs.
+    :param stop_level: stop training once every task's success rate is at least this in the last two
+        points (None: never).
     """
 
-    def __init__(self, tasks: Sequence[str], every: int, n_episodes: int, seed: int) -> None:
+    def __init__(self, tasks: Sequence[str], every: int, n_episodes: int, seed: int, stop_level: float | None = None) -> None:
         super().__init__(verbose=0)
         self.tasks, self.every, self.n_episodes, self.seed = list(tasks), every, n_episodes, seed
+        self.stop_level = stop_level
         self.steps: list[int] = []
         self.success: dict[str, list[float]] = {task: [] for task in self.tasks}
         self.eval_time_s = 0.0
@@ -81,7 +84,13 @@ class LearningCurveCallback(BaseCallback):
             self._record()
             while self._next <= self.num_timesteps:
                 self._next += self.every
-        return True
+        return not self.solved()
+
+    def solved(self) -> bool:
+        """Every task at ``stop_level`` or more in the last two points."""
+        if self.stop_level is None or len(self.steps) < 2:
+            return False
+        return all(min(self.success[task][-2:]) >= self.stop_level for task in self.tasks)
 
     def _on_training_end(self) -> None:
         # Always end the curve at the final step count, so it reaches the final policy.
@@ -240,7 +249,9 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
     from sb3_mattar.mattar.checkpoint import MATTARCheckpointCallback
 
     path = os.path.join(folder, CHECKPOINT_FILE)
-    curve = LearningCurveCallback(spec.sources, spec.curve_every, spec.curve_episodes, spec.seed + EVAL_SEED_OFFSET)
+    curve = LearningCurveCallback(
+        spec.sources, spec.curve_every, spec.curve_episodes, spec.seed + EVAL_SEED_OFFSET, spec.stop_when_solved
+    )
     model, saved = _resume_training(spec, path)
     if model is None:
         model, saved = new_model(spec.sources, method, spec), {"elapsed_s": 0.0, "resumes": 0}
@@ -256,7 +267,7 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
         path, save_interval_s=checkpoint_interval_s(), save_on_training_end=False, extra=run_state
     )
     remaining = spec.timesteps - model.num_timesteps
-    if remaining > 0:
+    if remaining > 0 and not curve.solved():
         callbacks = CallbackList([curve, ProgressFileCallback(folder, spec.timesteps), checkpoint])
         model.learn(remaining, callback=callbacks, reset_num_timesteps=model.num_timesteps == 0)
     state = run_state()
@@ -268,6 +279,7 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
         "n_updates": int(model._n_updates),
         "buffer_episodes": {task: len(model.get_task_buffer(task)) for task in spec.sources},
         "resumes": state["resumes"],
+        "stopped_when_solved": curve.solved(),
     }
     model.save(os.path.join(folder, MODEL_FILE))
     # if adapting or evaluating fails, a rerun starts from the trained model

@@ -35,6 +35,8 @@ class RunSpec:
     :param model_kwargs: extra MATTAR constructor options.
     :param init_from: finetune only: a transfer run folder whose saved MATTAR model is reused
         instead of training a new one on the sources (None: train one).
+    :param stop_when_solved: end the training on the sources early once every source's success
+        rate is at least this in two learning-curve points in a row (None: train ``timesteps``).
     """
 
     kind: str
@@ -51,6 +53,7 @@ class RunSpec:
     finetune_steps: int = 0
     model_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
     init_from: str | None = None
+    stop_when_solved: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("transfer", "finetune"):
@@ -63,6 +66,11 @@ class RunSpec:
                 raise ValueError(f"RunSpec.{name} must be a non-negative int, got {value!r} ({type(value).__name__})")
         if not self.sources:
             raise ValueError("RunSpec needs at least one source task")
+        level = self.stop_when_solved
+        if level is not None and (isinstance(level, bool) or not isinstance(level, int | float) or not 0 < level <= 1):
+            raise ValueError(f"RunSpec.stop_when_solved must be a success rate in (0, 1] or None, got {level!r}")
+        if level is not None and not self.curve_every:
+            raise ValueError("RunSpec.stop_when_solved needs learning-curve points (curve_every > 0)")
 
     @property
     def name(self) -> str:
@@ -73,6 +81,8 @@ class RunSpec:
         data = dataclasses.asdict(self)
         data["sources"] = list(self.sources)
         data["unseen"] = list(self.unseen)
+        if self.stop_when_solved is None:
+            del data["stop_when_solved"]  # the specs of runs made before the option stay the same
         return data
 
     @classmethod

@@ -49,6 +49,7 @@ def resolve_config(
     methods: Sequence[str] | None = None,
     model_kwargs: dict[str, Any] | None = None,
     command: str | None = None,
+    stop_when_solved: float | None = None,
 ) -> dict[str, Any]:
     """The full configuration of a benchmark: the profile's values, overridden by every given argument.
 
@@ -65,6 +66,8 @@ def resolve_config(
     :param methods: table rows (method keys or the paper's labels).
     :param model_kwargs: MATTAR constructor options, on top of the profile's.
     :param command: the command line, recorded in the outputs.
+    :param stop_when_solved: end a run's training once every source reaches this success rate in two
+        learning-curve points in a row (None: the full ``timesteps``).
     """
     fam, prof = get_family(family), get_profile(profile)
     sources = list(sources) if sources else list(fam.sources[: prof.max_sources])
@@ -87,6 +90,8 @@ def resolve_config(
         "model_kwargs": {**prof.model_kwargs, **(model_kwargs or {})},
         "command": command or shlex.join(["python", "-m", "sb3_mattar.benchmark", *sys.argv[1:]]),
     }
+    if stop_when_solved is not None:
+        config["stop_when_solved"] = stop_when_solved
     for key in ("seeds", "timesteps", "adapt_steps", "eval_episodes", "curve_every", "finetune_steps"):
         if not isinstance(config[key], int) or config[key] < 0:
             raise ValueError(f"{key} must be a non-negative int, got {config[key]!r} ({type(config[key]).__name__})")
@@ -111,6 +116,8 @@ def _spec(config: dict[str, Any], kind: str, method: str, seed: int, **extra: An
     )
     values = {k: config[k] for k in fields}
     values["model_kwargs"] = dict(config["model_kwargs"])
+    if kind == "transfer":
+        values["stop_when_solved"] = config.get("stop_when_solved")
     values.update(extra)
     return RunSpec(kind=kind, family=config["family"], method=method, seed=seed, **values)
 
