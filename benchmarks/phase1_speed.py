@@ -1,7 +1,7 @@
 """Phase 1 at the library's defaults, end to end through ``learn()``, and the mu it leads to.
 
 Phase 1 on Spread 2/4/7/9: 50k random-policy steps per source (plus the held-out steps), then
-2000 explainer updates of 256 transitions per source (``--patience 3``: stop early once the held-out
+1000 explainer updates (the default) of 256 transitions per source (``--patience 3``: stop early once the held-out
 loss has not improved by 1% in three evaluations 100 updates apart). Target: <= 5 minutes on a 2-core
 CPU. Then ``adapt("mattar/Spread-5-v0", steps=50_000)`` (target: <= 60 s) and its mu.
 
@@ -23,6 +23,7 @@ import time
 from _common import save_json  # noqa: E402  (the benchmarks folder)
 
 from sb3_mattar import MATTAR
+from sb3_mattar.mattar.hyperparameters import Phase1Config
 
 
 def main() -> None:
@@ -30,7 +31,7 @@ def main() -> None:
     parser.add_argument("--sources", nargs="+", type=int, default=[2, 4, 7, 9], help="Spread team sizes")
     parser.add_argument("--unseen", nargs="+", type=int, default=[5], help="Spread sizes to adapt to (the first is timed)")
     parser.add_argument("--repr-steps", type=int, default=50_000)
-    parser.add_argument("--repr-updates", type=int, default=2000)
+    parser.add_argument("--repr-updates", type=int, default=Phase1Config.updates, help="explainer updates")
     parser.add_argument("--patience", type=int, default=0, help="phase1_kwargs['patience']; 0: no early stop (the default)")
     parser.add_argument("--adapt-steps", type=int, default=50_000)
     parser.add_argument("--threads", type=int, default=1, help="MATTAR's n_threads")

@@ -301,6 +301,11 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
         config = json.load(f)
     check_transfer_outputs(out, config)
     assert "Zero-shot success rate" in capsys.readouterr().out
+    with open(os.path.join(out, "report.md")) as f:
+        training = f.read().split("## Training")[1]
+    # one row per trained method, each run's steps and wall-clock
+    assert re.search(r"\| MATTAR \| 0\.00M steps, \d+ min \|", training), training
+    assert re.search(r"\| w/o task rep\. \| 0\.00M steps, \d+ min \|", training), training
     for result in stored_results(out):
         assert result["figures"]["num_timesteps"] >= config["timesteps"]
         curve = result["figures"]["curve"]

@@ -52,6 +52,15 @@ def summarise_transfer(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
         for metric in ("success_rate", "mean_return", "mean_length"):
             entry[metric] = {t: mean_std([run["figures"]["eval"][key][t][metric] for run in runs]) for t in tasks}
         own = [run for run in runs if run["spec"]["method"] == key]
+        # the training of each run of this row's own model (the 0 task rep. row has none)
+        entry["training"] = [
+            {
+                "seed": run["spec"]["seed"],
+                "steps": run["figures"].get("num_timesteps"),
+                "train_s": run["figures"].get("timing_s", {}).get("train"),
+            }
+            for run in sorted(own, key=lambda run: run["spec"]["seed"])
+        ]
         for field in ("weights", "source_errors"):
             entry[field] = {}
             for unseen in runs[0]["spec"]["unseen"]:
@@ -82,6 +91,27 @@ def transfer_table(summary: dict[str, Any], family: str, sources: Sequence[str],
             paper = paper_cell(family, entry["label"], task_size(task))
             theirs = _fmt(*paper) if paper else MISSING
             cells.append(f"{_fmt(ours.get('mean'), ours.get('std'))} / {theirs}")
+        lines.append(_row(cells))
+    return "\n".join(lines)
+
+
+def training_table(summary: dict[str, Any]) -> str:
+    """Env steps and training wall-clock of every trained run (rows: methods, one cell per seed)."""
+    trained = [entry for entry in summary.values() if entry.get("training")]
+    if not trained:
+        return MISSING
+    seeds = sorted({run["seed"] for entry in trained for run in entry["training"]})
+    lines = [_row([""] + [f"seed {seed}" for seed in seeds]), _row(["---"] * (len(seeds) + 1))]
+    for entry in trained:
+        by_seed = {run["seed"]: run for run in entry["training"]}
+        cells = [entry["label"]]
+        for seed in seeds:
+            run = by_seed.get(seed)
+            if run is None or run["steps"] is None:
+                cells.append(MISSING)
+            else:
+                wall = f", {run['train_s'] / 60:.0f} min" if run["train_s"] is not None else ""
+                cells.append(f"{run['steps'] / 1e6:.2f}M steps{wall}")
         lines.append(_row(cells))
     return "\n".join(lines)
 
@@ -169,7 +199,17 @@ def transfer_report(summary: dict[str, Any], config: dict[str, Any]) -> str:
         "## Mean return (ours)",
         "",
         metric_table(summary, "mean_return", list(sources) + list(unseen)),
+        "",
+        "## Training (env steps and wall-clock per run, evaluations excluded)",
+        "",
+        training_table(summary),
     ]
+    if config.get("stop_when_solved") is not None:
+        parts += [
+            "",
+            f"A run's training ended early once every source had a success rate >= {config['stop_when_solved']} "
+            "at two learning-curve points in a row (`--stop-when-solved`).",
+        ]
     for key, entry in summary.items():
         if not entry["weights"]:
             continue
