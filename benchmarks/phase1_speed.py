@@ -1,7 +1,7 @@
 """Phase 1 at the library's defaults, end to end through ``learn()``, and the mu it leads to.
 
 Phase 1 on Spread 2/4/7/9: 50k random-policy steps per source (plus the held-out steps), then
-1000 explainer updates (the default) of 256 transitions per source (``--patience 3``: stop early once the held-out
+700 explainer updates (the default) of 256 transitions per source (``--patience 3``: stop early once the held-out
 loss has not improved by 1% in three evaluations 100 updates apart). Target: <= 5 minutes on a 2-core
 CPU. Then ``adapt("mattar/Spread-5-v0", steps=50_000)`` (target: <= 60 s) and its mu.
 

@@ -41,11 +41,11 @@ class Phase1Config:
 
     steps: int = 50_000
     """Random-policy env steps collected per source task (the paper's 50k)."""
-    updates: int = 1000
+    updates: int = 700
     """Explainer updates (at most, with ``patience``); each sums the loss over all sources. On Spread
     2/4/7/9 mu on the unseen sizes settled from about 700 updates on (``benchmarks/phase1_checkpoints.py``,
-    two seeds: the top source was a nearest team size in 7/8 cases at 700, 1000 and 2000 updates, 4-5/8
-    up to 500)."""
+    two seeds: the top source was a nearest team size in 7/8 cases at 700, 1000 and 2000 updates, 8/8 at
+    1500, 4-5/8 from 200 to 500)."""
     patience: int | None = None
     """With an int, stop after that many held-out measurements (every 100 updates) in a row without a 1%
     gain on the best. None always runs ``updates``: on Spread 2/4/7/9 the held-out loss was flat after
