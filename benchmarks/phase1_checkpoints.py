@@ -48,6 +48,27 @@ class _Checkpoints:
             self.kept[step] = copy.deepcopy(self.explainer.state_dict())
 
 
+def _collect(task: str, steps: int, seed: int):
+    return collect_random_transitions(make_team_vec_env(task, n_envs=8), steps, seed=seed, task_id=task)
+
+
+def _mu_row(explainer: RepresentationExplainer, unseen: dict, zs: dict, held_out: dict, seed: int) -> dict:
+    """mu on every unseen size with the explainer as it is now, and whether its top source is a nearest size."""
+    row = {}
+    for n, new in unseen.items():
+        start = time.perf_counter()
+        rep = infer_task_representation(explainer, new, zs, source_data=held_out, seed=seed)
+        top = int(rep.top(1)[0][0].split("-")[1])
+        row[str(n)] = {
+            "weights": rep.weights,
+            "source_errors": rep.source_errors,
+            "top": top,
+            "matched": top in NEAREST[n],
+            "seconds": time.perf_counter() - start,
+        }
+    return row
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--updates", type=int, default=2000)
@@ -62,14 +83,8 @@ def main() -> None:
     seed = args.seed * 1000  # seed 0 keeps the data of the first measurement
     ids = [f"mattar/Spread-{n}-v0" for n in SOURCES]
     with torch_threads(args.threads):
-        data = {
-            k: collect_random_transitions(make_team_vec_env(k, n_envs=8), args.steps, seed=seed + i, task_id=k)
-            for i, k in enumerate(ids)
-        }
-        held_out = {
-            k: collect_random_transitions(make_team_vec_env(k, n_envs=8), 4096, seed=seed + 500 + i, task_id=k)
-            for i, k in enumerate(ids)
-        }
+        data = {k: _collect(k, args.steps, seed + i) for i, k in enumerate(ids)}
+        held_out = {k: _collect(k, 4096, seed + 500 + i) for i, k in enumerate(ids)}
         zs = dict(zip(ids, orthonormal_representations(len(ids), 32, seed=args.seed), strict=True))
         th.manual_seed(args.seed)
         explainer = RepresentationExplainer(data[ids[0]].layout, task_rep_dim=32)
@@ -84,37 +99,13 @@ def main() -> None:
             eval_data=held_out,
             eval_interval=100,
         )
-        unseen = {
-            n: collect_random_transitions(
-                make_team_vec_env(f"mattar/Spread-{n}-v0", n_envs=8),
-                args.steps,
-                seed=seed + 100 + n,
-                task_id=f"mattar/Spread-{n}-v0",
-            )
-            for n in NEAREST
-        }
+        unseen = {n: _collect(f"mattar/Spread-{n}-v0", args.steps, seed + 100 + n) for n in NEAREST}
         results = {"args": vars(args), "train_seconds": history.seconds, "validation": history.validation, "checkpoints": {}}
         for step, state in sorted(checkpoints.kept.items()):
             explainer.load_state_dict(state)
-            row = {}
-            for n, new in unseen.items():
-                start = time.perf_counter()
-                rep = infer_task_representation(explainer, new, zs, source_data=held_out, seed=args.seed)
-                top = int(rep.top(1)[0][0].split("-")[1])
-                row[str(n)] = {
-                    "weights": rep.weights,
-                    "source_errors": rep.source_errors,
-                    "top": top,
-                    "matched": top in NEAREST[n],
-                    "seconds": time.perf_counter() - start,
-                }
-            results["checkpoints"][str(step)] = row
-            matched = sum(r["matched"] for r in row.values())
-            print(
-                f"{step:5d} updates: top source "
-                + ", ".join(f"{n}->{r['top']}" for n, r in row.items())
-                + f"  ({matched}/4 matched)"
-            )
+            row = results["checkpoints"][str(step)] = _mu_row(explainer, unseen, zs, held_out, args.seed)
+            tops = ", ".join(f"{n}->{r['top']}" for n, r in row.items())
+            print(f"{step:5d} updates: top source {tops}  ({sum(r['matched'] for r in row.values())}/4 matched)")
     save_json(results, args.out)
 
 

@@ -195,7 +195,8 @@ def test_evaluate_policy_and_predict_single_observation():
     model2 = MATTAR("PINPolicy", make_mock_vec_env(1, n_agents=2), **FAST)
     obs, _ = single.reset(seed=0)
     action, state = model2.predict(obs, deterministic=True)
-    assert action.shape == (2,) and state.shape == (1, 2, 64)
+    # the GRU state (64) and the previous action
+    assert action.shape == (2,) and state.shape == (1, 2, 65) == (1, 2, model2.policy.agent_net.state_dim)
     action2, state2 = model2.predict(obs, state=state, deterministic=True)
     assert not np.allclose(state, state2), "the GRU state must be carried through `state`"
     _, reset_state = model2.predict(obs, state=state, episode_start=np.array([True]), deterministic=True)

@@ -42,17 +42,14 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
 
     Each source task is conditioned on its fixed representation z (the rows of one orthonormal
     basis). One rollout collects ``n_envs`` episodes of one task, then ``gradient_steps`` updates
-    per collected episode follow. With ``update_schedule="per_task"`` (the authors' multi-task
-    loop) each is a double-Q TD update on ``batch_size`` episodes of the task just collected; with
-    ``"summed"`` every update sums the losses of a batch of every source (about one single-task
-    update's cost per source). Time limits are not terminal states: a truncated episode
-    bootstraps from its last observation, a terminated one does not.
+    per collected episode follow. With ``update_schedule="per_task"`` (the authors' loop) each is a
+    double-Q TD update on ``batch_size`` episodes of the task just collected; ``"summed"`` sums a
+    batch of every source per update. Time limits are not terminal: a truncated episode bootstraps.
 
     Defaults follow pymarl's QMIX: gamma 0.99, batch 32 episodes, buffer 5000 episodes, lr 5e-4
     (Adam, as EPyMARL; pymarl's RMSprop: ``policy_kwargs=dict(optimizer_class=th.optim.RMSprop)``),
     grad-norm clip 10, target update every 200 episodes (over all tasks), epsilon 1.0 -> 0.05 over
-    50k steps, 8 parallel envs per task, and the agents read their previous actions (pymarl's
-    ``obs_last_action``; ``policy_kwargs=dict(last_action=False)`` turns it off).
+    50k steps, 8 envs per task; agents read their previous action (``policy_kwargs=dict(last_action=False)``: not).
 
     :param policy: ``"PINPolicy"`` or a policy class.
     :param env: the source task(s): one env id / TeamEnv / PettingZoo ParallelEnv / VecEnv, or a list.
@@ -416,8 +413,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         policy = self.policy
         obs, state, avail = (x.to(self.device) for x in (batch.obs, batch.state, batch.avail))
         actions, reward, terminated, filled = (x.to(self.device) for x in batch[3:])
-        # the previous action of every step, for a network that reads it (None: not computed)
-        prev = policy.agent_net.previous_actions(actions) if policy.agent_net.last_action else None
+        prev = policy.agent_net.previous_actions(actions)  # None unless the network reads them
         q, _ = policy.agent_net(obs, layout, z, prev_actions=prev)  # [B, T+1, n, A], online over the whole sequence
         q_taken = q[:, :-1].gather(-1, actions.unsqueeze(-1)).squeeze(-1)
         q_tot = policy.mixer(q_taken, state[:, :-1], layout, z)

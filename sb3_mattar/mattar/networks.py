@@ -289,10 +289,10 @@ class AgentNetwork(nn.Module):
             return hidden
         return th.cat([hidden, (actions.to(hidden.dtype) + 1.0).view(1, -1, 1)], dim=-1)
 
-    @staticmethod
-    def previous_actions(actions: th.Tensor) -> th.Tensor:
-        """Previous action codes ``[B, T+1, n]`` for a batch of whole episodes' actions ``[B, T, n]``."""
-        return nn.functional.pad(actions + 1, (0, 0, 1, 0))
+    def previous_actions(self, actions: th.Tensor) -> th.Tensor | None:
+        """Previous action codes ``[B, T+1, n]`` for a batch of whole episodes' actions ``[B, T, n]``
+        (None without ``last_action``: the network does not read them)."""
+        return nn.functional.pad(actions + 1, (0, 0, 1, 0)) if self.last_action else None
 
     def forward(
         self,
