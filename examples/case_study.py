@@ -46,7 +46,8 @@ TRAIN_KWARGS = {
     "batch_size": 8,
     "gradient_steps": 0.5,
     "learning_rate": 1e-3,
-    "exploration_steps": 20_000,
+    # epsilon anneals over each goal's own steps (per-task schedule): 2.5k of the ~7.5k per goal
+    "exploration_steps": 2_500,
     "target_update_interval": 100,
     "buffer_size": 2000,
     # 0.01 keeps mu graded between the two nearest goals; 0.1 (the default) drives it to one source
