@@ -190,6 +190,12 @@ def test_config_resolution_and_errors():
     assert (paper["timesteps"], paper["seeds"], paper["adapt_steps"], paper["eval_episodes"]) == (12_345, 5, 50_000, 32)
     nav = resolve_config("navigation", "quick", command="x")
     assert len(nav["sources"]) == 8 and nav["unseen"] == [f"mattar/Navigation-unseen-{k}-v0" for k in range(8)]
+    # epsilon anneals per task: the quick profile's decay is a fifth of each source's share of the steps
+    assert nav["model_kwargs"]["exploration_steps"] == 2_500
+    assert resolve_config("spread", "quick", command="x")["model_kwargs"]["exploration_steps"] == 5_000
+    assert resolve_config("spread", "paper", command="x")["model_kwargs"]["exploration_steps"] == 50_000
+    given = resolve_config("spread", "quick", model_kwargs={"exploration_steps": 7}, command="x")
+    assert given["model_kwargs"]["exploration_steps"] == 7
     with pytest.raises(ValueError, match="unknown task family 'spred'"):
         resolve_config("spred", "tiny")
     with pytest.raises(ValueError, match="unknown profile"):

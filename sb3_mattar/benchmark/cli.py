@@ -54,6 +54,8 @@ def profiles_help() -> str:
         )
         if p.model_kwargs:
             lines.append("          MATTAR overrides: " + ", ".join(f"{k}={v}" for k, v in p.model_kwargs.items()))
+        if p.exploration_fraction is not None:
+            lines.append(f"          exploration_steps: {p.exploration_fraction} of each source task's share of the steps")
         lines.append(f"          {p.note}")
     lines.append("")
     lines.append("families (--family; --sources / --unseen take sizes or names as below, or full ids):")

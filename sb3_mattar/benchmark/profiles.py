@@ -130,6 +130,10 @@ class Profile:
     :param max_sources: keep only the first ``max_sources`` default source tasks (None: all).
     :param max_unseen: keep only the first ``max_unseen`` default unseen tasks (None: all).
     :param model_kwargs: MATTAR constructor overrides (e.g. a shorter phase 1 for cheap profiles).
+    :param exploration_fraction: when set and ``model_kwargs`` gives no ``exploration_steps``, epsilon
+        anneals over this fraction of each source task's share of ``timesteps`` (MATTAR anneals per
+        task): ``exploration_steps = round(fraction * timesteps / n_sources)``. A fixed step count
+        would leave epsilon high on a family with many sources (eight Navigation goals).
     :param note: one sentence printed with every table made under this profile.
     """
 
@@ -145,7 +149,15 @@ class Profile:
     max_sources: int | None = None
     max_unseen: int | None = None
     model_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    exploration_fraction: float | None = None
     note: str = ""
+
+    def exploration_steps(self, timesteps: int, n_sources: int) -> int | None:
+        """Epsilon's decay length per task for a run of ``timesteps`` on ``n_sources`` tasks (None: the
+        library default or ``model_kwargs``)."""
+        if self.exploration_fraction is None or "exploration_steps" in self.model_kwargs:
+            return None
+        return max(1, round(self.exploration_fraction * timesteps / max(1, n_sources)))
 
 
 PROFILES: dict[str, Profile] = {
@@ -188,9 +200,11 @@ PROFILES: dict[str, Profile] = {
             # (benchmarks/train_throughput.py, benchmarks/phase1_speed.py)
             model_kwargs={
                 "batch_size": 8,
-                "exploration_steps": 20_000,
                 "phase1_kwargs": {"steps": 5_000, "updates": 300, "batch_size": 64},
             },
+            # epsilon anneals over each task's own steps: a fifth of a task's share (Spread 5k, Navigation
+            # 2.5k). The 20k of before left epsilon at 0.6 on eight Navigation goals (7.5k steps each).
+            exploration_fraction=0.2,
             note=(
                 "quick: 2 seeds, 100k training steps, 5k adaptation steps, batches of 8 episodes per task, "
                 "phase 1 on 5k samples per source with 300 explainer updates of 64 (the paper: 5 seeds, 2M steps, "
@@ -211,6 +225,8 @@ PROFILES: dict[str, Profile] = {
             # ~4 h per run here, a quarter fits 90 min, and per wall-clock second it learnt more
             # (docs/results.md, "Learning the sources"); the library default stays the authors' 1
             model_kwargs={"gradient_steps": 0.25},
+            # a tenth of each task's share: 50k on four sources, the authors' (and the library's) default
+            exploration_fraction=0.1,
             note=(
                 "paper: the paper's budget (2M steps, 5 seeds, 50k adaptation steps, 32 episodes), with 0.25 "
                 "updates per collected episode (the authors': 1)."

@@ -100,6 +100,9 @@ def resolve_config(
     overlap = set(config["sources"]) & set(config["unseen"])
     if overlap:
         raise ValueError(f"tasks {sorted(overlap)} are both source and unseen tasks")
+    exploration = prof.exploration_steps(config["timesteps"], len(config["sources"]))
+    if exploration is not None and "exploration_steps" not in config["model_kwargs"]:
+        config["model_kwargs"]["exploration_steps"] = exploration
     return config
 
 
