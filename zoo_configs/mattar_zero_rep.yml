@@ -65,7 +65,8 @@ mattar/Navigation-0-v0:
   batch_size: 32
   buffer_size: 5000
   target_update_interval: 200
-  exploration_steps: 50000
+  # epsilon anneals over each goal's own steps: a fifth of its 62.5k
+  exploration_steps: 12500
   task_rep_dim: 32
   phase1_kwargs:
     steps: 50000
