@@ -18,7 +18,7 @@ import pytest
 from sb3_mattar.benchmark import RunFailedError, RunSpec, rebuild_report, resolve_config, run_grid, transfer_benchmark
 from sb3_mattar.benchmark.cli import main, steps
 from sb3_mattar.benchmark.paper import paper_cell
-from sb3_mattar.benchmark.profiles import METHODS, task_label
+from sb3_mattar.benchmark.profiles import METHODS, paper_key, task_label
 from sb3_mattar.benchmark.runs import methods_to_train
 from sb3_mattar.benchmark.suite import finetune_benchmark, transfer_specs
 from sb3_mattar.mattar.task_rep import TaskRepresentation
@@ -150,7 +150,7 @@ def check_transfer_outputs(out: str, config: dict) -> None:
             ours = [r["figures"]["eval"][key][task]["success_rate"] for r in results if key in r["figures"]["eval"]]
             assert float(match.group(1)) == pytest.approx(np.mean(ours), abs=0.005)
             assert float(match.group(2)) == pytest.approx(np.std(ours), abs=0.005)
-            paper = paper_cell(config["family"], label, int(task_label(task)))
+            paper = paper_cell(config["family"], label, paper_key(task))
             assert (match.group(3) is None) == (paper is None)
             if paper:
                 assert float(match.group(3)) == pytest.approx(paper[0])
@@ -161,7 +161,8 @@ def check_transfer_outputs(out: str, config: dict) -> None:
         assert len(mu_rows) == len(config["sources"])
         for line in mu_rows:
             for cell in [c.strip() for c in line.strip("|").split("|")][1:]:
-                assert re.match(r"^\d+\.\d+ ± \d+\.\d+$", cell), cell
+                # "ours / paper" where the paper's Table 6 has the column (SMAC's 4m, 10m_vs_12m, ...)
+                assert re.match(r"^\d+\.\d+ ± \d+\.\d+( / \d\.\d\d)?$", cell), cell
     for source in config["sources"]:
         assert os.path.getsize(os.path.join(out, f"learning_curves_{task_label(source)}.png")) > 1000
     with open(os.path.join(out, "results.json")) as f:
@@ -314,6 +315,11 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
     assert re.search(r"\| w/o task rep\. \| 0\.00M steps, \d+ min \|", training), training
     for result in stored_results(out):
         assert result["figures"]["num_timesteps"] >= config["timesteps"]
+        # collection throughput: every phase-2 step was collected by the family's batched numpy core
+        throughput = result["figures"]["throughput"]
+        assert set(throughput["vec_env"].values()) == {"TeamVecEnv[SpreadCore]"}
+        assert throughput["collect"]["env_steps"] == result["figures"]["num_timesteps"]
+        assert throughput["collect"]["env_steps_per_s"] > 0 and throughput["train_env_steps_per_s"] > 0
         curve = result["figures"]["curve"]
         assert curve["steps"] and curve["steps"][-1] >= config["timesteps"]
         if result["spec"]["method"] == "mattar":

@@ -84,6 +84,8 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
     for key in ("num_timesteps", "n_updates", "buffer_episodes", "curve"):
         assert got[key] == want[key], key
     assert want["n_updates"] > 0 and sum(want["buffer_episodes"].values()) > 0
+    # the collection counters continue from the checkpoint: every phase-2 step counted once
+    assert got["throughput"]["collect"]["env_steps"] == want["throughput"]["collect"]["env_steps"] == want["num_timesteps"]
     # the same trained policy: the same mu and the same evaluation
     assert resumed["eval"] == expected["eval"]
     assert resumed["task_reps"] == expected["task_reps"]

@@ -1,4 +1,4 @@
-"""Transfer benchmark: the paper's MPE tables, Table 6 and the case study in one command.
+"""Transfer benchmark: the paper's MPE and SMAC (on SMAX) tables, Table 6 and the case study in one command.
 
 ``python -m sb3_mattar.benchmark transfer --family spread --profile quick --out results/spread``;
 see :mod:`sb3_mattar.benchmark.cli` for every command and :mod:`sb3_mattar.benchmark.suite` for

@@ -6,6 +6,7 @@ Examples::
         --seeds 5 --timesteps 2e6 --out results/spread
     python -m sb3_mattar.benchmark transfer --family gather --profile quick --n-jobs 2 --out results/gather
     python -m sb3_mattar.benchmark transfer --family navigation --profile quick --out results/navigation
+    python -m sb3_mattar.benchmark transfer --family smax-marines --profile tiny --out results/smax_tiny
     python -m sb3_mattar.benchmark finetune --family spread --target 6 --init-from results/spread --out results/spread_ft
     python -m sb3_mattar.benchmark report --out results/spread
 """
@@ -65,6 +66,25 @@ def profiles_help() -> str:
     return "\n".join(lines)
 
 
+JAX_CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+
+
+def jax_cache_dir(family: str) -> str | None:
+    """Give JAX a persistent compilation cache for the SMAX families; the folder used (None: none).
+
+    Compiling a SMAX map's jitted step takes 10-20 s per map and batch size on a CPU, in every process
+    that runs it (each worker of ``--n-jobs``, each resumed run); from the cache it takes well under a
+    second. ``$JAX_COMPILATION_CACHE_DIR`` chooses the folder (empty: no cache); by default it is
+    ``$XDG_CACHE_HOME/sb3_mattar/jax`` (``~/.cache/sb3_mattar/jax``). It is set as an environment
+    variable before JAX is imported, so worker processes inherit it.
+    """
+    if JAX_CACHE_ENV in os.environ or not family.startswith("smax"):
+        return os.environ.get(JAX_CACHE_ENV) or None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    os.environ[JAX_CACHE_ENV] = path = os.path.join(base, "sb3_mattar", "jax")
+    return path
+
+
 def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--family", choices=sorted(FAMILIES), default="spread", help="task family (see below)")
     parser.add_argument("--profile", choices=sorted(PROFILES), default="paper", help="budget (see below)")
@@ -111,7 +131,7 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m sb3_mattar.benchmark",
-        description="The paper's experiments: transfer (Tables 4-6: zero-shot transfer of MATTAR and its ablations, mu), "
+        description="The paper's experiments: transfer (Tables 1, 3-6: zero-shot transfer of MATTAR and its ablations, mu), "
         "finetune (Figure 4), report (rebuild an output folder's tables). `transfer --help` shows each option's default.",
         epilog=profiles_help(),
         formatter_class=_HelpFormatter,
@@ -190,6 +210,9 @@ def _run(args: argparse.Namespace) -> int:
     os.environ[CHECKPOINT_ENV] = repr(args.checkpoint_every)
     run = {"n_jobs": args.n_jobs, "backend": args.backend, "ray_address": args.ray_address, "force": args.force}
     run["progress"] = not args.no_progress
+    cache = jax_cache_dir(args.family)
+    if cache:
+        print(f"JAX compilation cache: {cache} (${JAX_CACHE_ENV} sets it, empty for none)")
     if args.command == "transfer":
         config = resolve_config(**common, unseen=args.unseen, methods=args.methods, stop_when_solved=args.stop_when_solved)
         transfer_benchmark(args.out, config, **run)

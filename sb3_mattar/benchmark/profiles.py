@@ -104,9 +104,15 @@ def task_size(env_id: str) -> int | None:
 
 
 def task_label(env_id: str) -> str:
-    """Short column label of a task: ``mattar/Spread-5-v0`` -> ``5``, ``mattar/Navigation-3-v0`` -> ``3``."""
+    """Short column label of a task: ``mattar/Spread-5-v0`` -> ``5``, ``mattar/SMAX-5m_vs_6m-v0`` -> ``5m_vs_6m``."""
     match = re.fullmatch(r"mattar/[A-Za-z]+-(.+)-v\d+", env_id)
     return match.group(1) if match else env_id
+
+
+def paper_key(env_id: str) -> int | str:
+    """The paper's column of a task: its number of agents for grid MPE (``5``), else its label (a SMAX map name)."""
+    size = task_size(env_id)
+    return size if size is not None else task_label(env_id)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """What one benchmark run does with MATTAR: train, record learning curves, adapt, evaluate.
 
 Two run functions (see :data:`sb3_mattar.benchmark.runner.RunFn`): :func:`transfer_run` (paper
-Section 4.1, Tables 4-6) and :func:`finetune_run` (Section 4.2, Figure 4). Every call into
+Section 4.1, Tables 1 and 3-6) and :func:`finetune_run` (Section 4.2, Figure 4). Every call into
 MATTAR's public API is in this module, in small functions, so an API change is fixed in one place.
 """
 
@@ -18,6 +18,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from sb3_mattar.benchmark.profiles import METHODS, Method, get_method
 from sb3_mattar.benchmark.spec import RunSpec, write_json
+from sb3_mattar.benchmark.throughput import CollectionTimer, collection_summary
 
 MODEL_FILE = "model.zip"
 TRAINED_FILE = "trained.json"
@@ -217,6 +218,7 @@ def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
         "task_reps": reps,
         "curve": trained["curve"],
         "timing_s": timing,
+        "throughput": trained.get("throughput"),
         "num_timesteps": trained["num_timesteps"],
     }
 
@@ -252,29 +254,35 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
     curve = LearningCurveCallback(
         spec.sources, spec.curve_every, spec.curve_episodes, spec.seed + EVAL_SEED_OFFSET, spec.stop_when_solved
     )
+    timer = CollectionTimer(curve)
     model, saved = _resume_training(spec, path)
     if model is None:
         model, saved = new_model(spec.sources, method, spec), {"elapsed_s": 0.0, "resumes": 0}
     else:
         curve.load_state(saved["curve"])
+        timer.load_state(saved.get("collection", {}))
     start = time.perf_counter()
 
     def run_state() -> dict[str, Any]:
         elapsed = saved["elapsed_s"] + time.perf_counter() - start
-        return {"spec": spec.to_dict(), "curve": curve.state_dict(), "elapsed_s": elapsed, "resumes": saved["resumes"]}
+        state = {"spec": spec.to_dict(), "curve": curve.state_dict(), "elapsed_s": elapsed, "resumes": saved["resumes"]}
+        return {**state, "collection": timer.state_dict()}
 
     checkpoint = MATTARCheckpointCallback(
         path, save_interval_s=checkpoint_interval_s(), save_on_training_end=False, extra=run_state
     )
     remaining = spec.timesteps - model.num_timesteps
     if remaining > 0 and not curve.solved():
-        callbacks = CallbackList([curve, ProgressFileCallback(folder, spec.timesteps), checkpoint])
+        # the timer after the checkpoint: a checkpoint written at a rollout's start is not collection time
+        callbacks = CallbackList([curve, ProgressFileCallback(folder, spec.timesteps), checkpoint, timer])
         model.learn(remaining, callback=callbacks, reset_num_timesteps=model.num_timesteps == 0)
     state = run_state()
+    train_s = state["elapsed_s"] - curve.eval_time_s
     trained = {
         "spec": spec.to_dict(),
         "curve": curve.to_dict(),
-        "timing_s": {"train": state["elapsed_s"] - curve.eval_time_s, "curve_eval": curve.eval_time_s},
+        "timing_s": {"train": train_s, "curve_eval": curve.eval_time_s},
+        "throughput": collection_summary(model, timer, train_s),
         "num_timesteps": int(model.num_timesteps),
         "n_updates": int(model._n_updates),
         "buffer_episodes": {task: len(model.get_task_buffer(task)) for task in spec.sources},
@@ -367,11 +375,12 @@ def finetune_run(spec: RunSpec, folder: str) -> dict[str, Any]:
     timing["setup"] = time.perf_counter() - start
     zero_shot = evaluate_task(model, target, spec.eval_episodes, eval_seed) if spec.method != "scratch_no_rep" else None
 
-    start = time.perf_counter()
+    start, timer = time.perf_counter(), CollectionTimer(curve)
     if spec.method == "scratch_no_rep":
-        model.learn(spec.finetune_steps, callback=curve)
+        model.learn(spec.finetune_steps, callback=CallbackList([curve, timer]))
     else:
-        learn_on(model, target, spec.finetune_steps, curve)
+        learn_on(model, target, spec.finetune_steps, CallbackList([curve, timer]))
     timing["learn"] = time.perf_counter() - start - curve.eval_time_s
     final = evaluate_task(model, target, spec.eval_episodes, eval_seed)
-    return {"curve": curve.to_dict(), "task_rep": rep, "zero_shot": zero_shot, "final": final, "timing_s": timing}
+    figures = {"curve": curve.to_dict(), "task_rep": rep, "zero_shot": zero_shot, "final": final, "timing_s": timing}
+    return {**figures, "throughput": collection_summary(model, timer, timing["learn"])}

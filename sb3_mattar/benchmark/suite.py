@@ -4,8 +4,8 @@ Outputs of ``transfer`` in ``out``:
 
 - ``config.json``: the resolved configuration (written first; ``report`` rebuilds from it);
 - ``runs/<method>_seed<k>/result.json`` and ``model.zip``: one per run (resumable);
-- ``report.md``: the paper's Table 4/5 layout (ours / paper), mean return, Table 6 (mu) and the
-  per-source errors;
+- ``report.md``: the paper's Table 1/3/4/5 layout (ours / paper), mean return, training wall-clock and
+  collection throughput, Table 6 (mu) and the per-source errors;
 - ``learning_curves_<task>.png``: success vs env steps per source task, seeds shaded;
 - ``results.json``: configuration, package versions, git commit, wall time, summary and every raw
   figure of every run.
@@ -24,7 +24,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from sb3_mattar.benchmark.paper import PAPER_BUDGET, PAPER_CASE_STUDY, PAPER_TRANSFER
+from sb3_mattar.benchmark.paper import PAPER_BUDGET, PAPER_CASE_STUDY, PAPER_SOURCES, PAPER_TRANSFER, PAPER_WEIGHTS
 from sb3_mattar.benchmark.plots import plot_curves
 from sb3_mattar.benchmark.profiles import FINETUNE_VARIANTS, get_family, get_method, get_profile, task_label
 from sb3_mattar.benchmark.runner import RunFn, run_grid
@@ -53,7 +53,7 @@ def resolve_config(
 ) -> dict[str, Any]:
     """The full configuration of a benchmark: the profile's values, overridden by every given argument.
 
-    :param family: task family (``spread``, ``gather``, ``navigation``).
+    :param family: task family (``spread``, ``gather``, ``navigation``, ``smax-marines``, ``smax-sz``).
     :param profile: ``tiny``, ``quick`` or ``paper``.
     :param sources: source task names or ids (default: the family's, cut to the profile's ``max_sources``).
     :param unseen: unseen task names or ids (default: the family's, cut to ``max_unseen``).
@@ -156,7 +156,13 @@ def write_transfer_report(
         **_header(config, wall_time_s),
         "summary": summary,
         "plots": plots,
-        "paper": {"transfer": PAPER_TRANSFER.get(config["family"]), "case_study": PAPER_CASE_STUDY, "budget": PAPER_BUDGET},
+        "paper": {
+            "transfer": PAPER_TRANSFER.get(config["family"]),
+            "source": PAPER_SOURCES.get(config["family"]),
+            "weights": PAPER_WEIGHTS.get(config["family"]),
+            "case_study": PAPER_CASE_STUDY,
+            "budget": PAPER_BUDGET,
+        },
         "runs": list(results),
     }
     write_json(os.path.join(out_dir, "results.json"), data)

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from sb3_mattar.benchmark.paper import PAPER_CASE_STUDY, paper_cell
-from sb3_mattar.benchmark.profiles import METHODS, get_method, task_label, task_size
+from sb3_mattar.benchmark.paper import PAPER_CASE_STUDY, PAPER_SOURCES, PAPER_WEIGHTS, paper_cell
+from sb3_mattar.benchmark.profiles import METHODS, get_method, paper_key, task_label
 
 MISSING = "n/a"
 
@@ -58,6 +58,7 @@ def summarise_transfer(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
                 "seed": run["spec"]["seed"],
                 "steps": run["figures"].get("num_timesteps"),
                 "train_s": run["figures"].get("timing_s", {}).get("train"),
+                "throughput": run["figures"].get("throughput"),
             }
             for run in sorted(own, key=lambda run: run["spec"]["seed"])
         ]
@@ -77,7 +78,7 @@ def _fmt(mean: float | None, std: float | None, spec: str = ".2f") -> str:
 
 
 def transfer_table(summary: dict[str, Any], family: str, sources: Sequence[str], unseen: Sequence[str]) -> str:
-    """The paper's Table 4/5 layout: rows are methods, columns source then unseen tasks.
+    """The paper's Table 1/3/4/5 layout: rows are methods, columns source then unseen tasks.
 
     Each cell reads ``ours / paper`` (mean ± std over seeds); ``n/a`` where there is no figure.
     """
@@ -88,7 +89,7 @@ def transfer_table(summary: dict[str, Any], family: str, sources: Sequence[str],
         cells = [entry["label"]]
         for task in tasks:
             ours = entry["success_rate"].get(task, {})
-            paper = paper_cell(family, entry["label"], task_size(task))
+            paper = paper_cell(family, entry["label"], paper_key(task))
             theirs = _fmt(*paper) if paper else MISSING
             cells.append(f"{_fmt(ours.get('mean'), ours.get('std'))} / {theirs}")
         lines.append(_row(cells))
@@ -116,6 +117,29 @@ def training_table(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def collection_table(summary: dict[str, Any]) -> str:
+    """Collection throughput of every trained run: env steps per second while collecting, and the VecEnv.
+
+    A cell reads ``<steady> env steps/s collecting (<all>), <train> per training second``: ``steady`` leaves
+    out each task's first rollout (e.g. JAX compiling the SMAX step), ``all`` keeps it, and the training
+    rate counts phase 1 and the updates too.
+    """
+    runs = [(entry["label"], run) for entry in summary.values() for run in entry.get("training", [])]
+    runs = [(label, run) for label, run in runs if run.get("throughput")]
+    if not runs:
+        return MISSING
+    lines = [_row(["", "seed", "VecEnv (n_envs)", "env steps/s"]), _row(["---"] * 4)]
+    for label, run in runs:
+        t = run["throughput"]
+        vec_envs = ", ".join(sorted(set(t["vec_env"].values())))
+        rates = (t["collect_steady"]["env_steps_per_s"], t["collect"]["env_steps_per_s"], t["train_env_steps_per_s"])
+        text = MISSING if rates[1] is None else f"{rates[0] or rates[1]:,.0f} collecting ({rates[1]:,.0f})"
+        if rates[2] is not None:
+            text += f", {rates[2]:,.0f} per training second"
+        lines.append(_row([label, str(run["seed"]), f"{vec_envs} ({t['n_envs']})", text]))
+    return "\n".join(lines)
+
+
 def metric_table(summary: dict[str, Any], metric: str, tasks: Sequence[str]) -> str:
     """Ours only: one metric (``mean_return`` or ``mean_length``) per method and task."""
     lines = [_row([""] + [task_label(t) for t in tasks]), _row(["---"] * (len(tasks) + 1))]
@@ -125,20 +149,57 @@ def metric_table(summary: dict[str, Any], metric: str, tasks: Sequence[str]) -> 
     return "\n".join(lines)
 
 
-def weights_table(per_unseen: dict[str, dict[str, dict[str, Any]]], sources: Sequence[str], spec: str = ".2f") -> str:
+def weights_table(
+    per_unseen: dict[str, dict[str, dict[str, Any]]],
+    sources: Sequence[str],
+    spec: str = ".2f",
+    paper: dict[str, dict[str, float]] | None = None,
+) -> str:
     """The paper's Table 6 layout: rows are source tasks, columns unseen tasks, cells mean ± std.
 
     :param spec: format of each number (``".3g"`` for prediction errors).
+    :param paper: the paper's coefficients, unseen label -> source label -> mu (:data:`PAPER_WEIGHTS`);
+        a column the paper has reads ``ours / paper``.
     """
     unseen = list(per_unseen)
+    paper = paper or {}
     lines = [_row(["Source"] + [task_label(u) for u in unseen]), _row(["---"] * (len(unseen) + 1))]
     for source in sources:
         cells = [task_label(source)]
         for u in unseen:
             cell = per_unseen[u].get(source, {})
-            cells.append(_fmt(cell.get("mean"), cell.get("std"), spec))
+            text = _fmt(cell.get("mean"), cell.get("std"), spec)
+            theirs = paper.get(task_label(u), {}).get(task_label(source))
+            cells.append(text if theirs is None else f"{text} / {theirs:.2f}")
         lines.append(_row(cells))
     return "\n".join(lines)
+
+
+def paper_weights_for(family: str, sources: Sequence[str]) -> dict[str, dict[str, float]] | None:
+    """The paper's Table 6 columns of ``family`` when the run has the paper's very sources, else None.
+
+    A coefficient is a share among the sources, so it compares only over the same set of sources.
+    """
+    weights = PAPER_WEIGHTS.get(family, {})
+    ours = {task_label(s) for s in sources}
+    same = {unseen: mu for unseen, mu in weights.items() if set(mu) == ours}
+    return same or None
+
+
+def paper_weights_lines(family: str) -> list[str]:
+    """The paper's Table 6 coefficients of ``family`` as a reference (empty for a family without them)."""
+    weights = PAPER_WEIGHTS.get(family)
+    if not weights:
+        return []
+    columns = "; ".join(
+        f"{unseen}: " + ", ".join(f"{source} {mu:.2f}" for source, mu in per_source.items())
+        for unseen, per_source in weights.items()
+    )
+    return [
+        f"Paper (Table 6, StarCraft II, over its {len(next(iter(weights.values())))} sources): {columns}. With the "
+        "paper's sources a column the paper has reads `ours / paper` above. The paper's figures come from SMAC, "
+        "not SMAX, so it is which sources mu favours that compares, not the numbers.",
+    ]
 
 
 def case_study_lines(per_unseen_weights: dict[str, Any], per_unseen_errors: dict[str, Any]) -> list[str]:
@@ -191,6 +252,8 @@ def transfer_report(summary: dict[str, Any], config: dict[str, Any]) -> str:
         "",
         "## Zero-shot success rate (ours / paper, mean ± std over seeds)",
         "",
+        f"Paper figures: {PAPER_SOURCES.get(family, 'none (the paper has no table for this family)')}.",
+        "",
         transfer_table(summary, family, sources, unseen),
         "",
         "`0 task rep.` is the trained MATTAR model of the same seed fed z = 0 on every task (paper Section 4.1); "
@@ -203,6 +266,10 @@ def transfer_report(summary: dict[str, Any], config: dict[str, Any]) -> str:
         "## Training (env steps and wall-clock per run, evaluations excluded)",
         "",
         training_table(summary),
+        "",
+        "## Collection throughput (env steps per second; VecEnv and copies per task)",
+        "",
+        collection_table(summary),
     ]
     if config.get("stop_when_solved") is not None:
         parts += [
@@ -217,8 +284,9 @@ def transfer_report(summary: dict[str, Any], config: dict[str, Any]) -> str:
             "",
             f"## Learned mu per unseen task ({entry['label']}; the paper's Table 6)",
             "",
-            weights_table(entry["weights"], sources),
+            weights_table(entry["weights"], sources, paper=paper_weights_for(family, sources) if key == "mattar" else None),
             "",
+            *([*paper_weights_lines(family), ""] if key == "mattar" and family in PAPER_WEIGHTS else []),
             f"## Forward-model error per source task under the unseen task's z ({entry['label']}; Figure 3a)",
             "",
             weights_table(entry["source_errors"], sources, ".3g") if entry["source_errors"] else MISSING,
