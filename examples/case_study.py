@@ -42,12 +42,16 @@ PROFILES = {
 # settings for a short run (the library defaults are the paper's 2M-step ones)
 TRAIN_KWARGS = {
     "n_envs": 8,
-    # 8 episodes from each of the 8 sources per update, one update per two collected episodes
+    # 8 episodes from each of the 8 sources per update (the summed schedule), one update per two collected
+    # episodes. The library's per-task updates (8 episodes of one goal each) learnt the sources but not the
+    # unseen goals: zero-shot over all eight 0.25 against 0.88 (seed 0, --quick, docs/results.md)
+    "update_schedule": "summed",
     "batch_size": 8,
     "gradient_steps": 0.5,
     "learning_rate": 1e-3,
-    # epsilon anneals over each goal's own steps (per-task schedule): 2.5k of the ~7.5k per goal
-    "exploration_steps": 2_500,
+    # epsilon anneals over the steps of all goals together: 20k of the 60k
+    "exploration_schedule": "global",
+    "exploration_steps": 20_000,
     "target_update_interval": 100,
     "buffer_size": 2000,
     # 0.01 keeps mu graded between the two nearest goals; 0.1 (the default) drives it to one source
