@@ -159,9 +159,9 @@ class Profile:
     note: str = ""
 
     def exploration_steps(self, timesteps: int, n_sources: int) -> int | None:
-        """Epsilon's decay length per task for a run of ``timesteps`` on ``n_sources`` tasks (None: the
-        library default or ``model_kwargs``)."""
-        if self.exploration_fraction is None or "exploration_steps" in self.model_kwargs:
+        """Epsilon's decay length per task for a run of ``timesteps`` on ``n_sources`` tasks (None: no
+        fraction; an ``exploration_steps`` in the resolved ``model_kwargs`` wins, see ``resolve_config``)."""
+        if self.exploration_fraction is None:
             return None
         return max(1, round(self.exploration_fraction * timesteps / max(1, n_sources)))
 
@@ -209,7 +209,7 @@ PROFILES: dict[str, Profile] = {
                 "phase1_kwargs": {"steps": 5_000, "updates": 300, "batch_size": 64},
             },
             # epsilon anneals over each task's own steps: a fifth of a task's share (Spread 5k, Navigation
-            # 2.5k). The 20k of before left epsilon at 0.6 on eight Navigation goals (7.5k steps each).
+            # 2.5k). The 20k of before left epsilon near 0.4 on eight Navigation goals (12.5k steps each).
             exploration_fraction=0.2,
             note=(
                 "quick: 2 seeds, 100k training steps, 5k adaptation steps, batches of 8 episodes per task, "
