@@ -141,6 +141,9 @@ def validate_learner(model: MultiTaskValueDecomposition) -> None:
             f"buffer_size={model.buffer_size} is smaller than batch_size={model.batch_size}: a buffer could never hold "
             "a batch, so no update would ever happen; use buffer_size >= batch_size"
         )
+    batch_agents = getattr(model, "batch_agents", None)  # absent from models saved before it existed
+    if batch_agents is not None:
+        check_int(batch_agents, "batch_agents", low=1, what="agent-episodes per task per update")
     check_number(model.gamma, "gamma", 0.0, 1.0, what="the discount factor")
     check_int(model.target_update_interval, "target_update_interval", low=1, what="episodes between target updates")
     check_number(model.exploration_initial_eps, "exploration_initial_eps", 0.0, 1.0)

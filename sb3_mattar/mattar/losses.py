@@ -4,7 +4,16 @@ value decomposition, and the transfer objective over mu (the explainer's J is
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch as th
+
+from sb3_mattar.mattar.networks import MASKED_LOGIT
+
+if TYPE_CHECKING:
+    from sb3_mattar.common.layout import EntityLayout
+    from sb3_mattar.mattar.buffers import EpisodeBatch
+    from sb3_mattar.mattar.policies import PINPolicy
 
 
 def td_targets(
@@ -76,3 +85,44 @@ def transfer_objective(
     """
     entropy = -(mu * th.log(mu.clamp(min=1e-12))).sum()
     return prediction_loss + lambda_h * entropy + lambda_loc * (mu @ own_fit), entropy
+
+
+def team_td_loss(
+    policy: PINPolicy,
+    batch: EpisodeBatch,
+    layout: EntityLayout,
+    z: th.Tensor | None,
+    gamma: float,
+    td_lambda: float,
+    n_tasks: int = 1,
+    device: th.device | str = "cpu",
+) -> tuple[th.Tensor, th.Tensor]:
+    """Masked double-Q TD loss of a batch of episodes and the mean chosen Q_tot.
+
+    The batch holds ``n_tasks`` tasks of one layout, stacked in equal parts; the loss is summed over
+    the tasks, each task's loss averaged over its own filled steps.
+
+    :param policy: the team policy (online and target agent networks and mixers).
+    :param batch: episodes ``[B, T+1, ...]`` from :meth:`~sb3_mattar.mattar.buffers.EpisodeBuffer.sample`.
+    :param layout: the entity layout the batch's tasks share.
+    :param z: per-sample task representations ``[B, m]``, or None without them.
+    :param gamma: discount factor.
+    :param td_lambda: lambda of the TD(lambda) targets (0: 1-step).
+    :param n_tasks: how many tasks the batch stacks.
+    :param device: where the networks live.
+    """
+    obs, state, avail = (x.to(device) for x in (batch.obs, batch.state, batch.avail))
+    actions, reward, terminated, filled = (x.to(device) for x in batch[3:])
+    prev = policy.agent_net.previous_actions(actions)  # None unless the network reads them
+    q, _ = policy.agent_net(obs, layout, z, prev_actions=prev)  # [B, T+1, n, A], online over the whole sequence
+    q_taken = q[:, :-1].gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+    q_tot = policy.mixer(q_taken, state[:, :-1], layout, z)
+    with th.no_grad():
+        q_target, _ = policy.agent_net_target(obs, layout, z, prev_actions=prev)
+        # double Q: the online network picks the next action among the available ones
+        next_actions = q[:, 1:].detach().masked_fill(~avail[:, 1:], MASKED_LOGIT).argmax(-1, keepdim=True)
+        q_next = q_target[:, 1:].gather(-1, next_actions).squeeze(-1)
+        target_tot = policy.mixer_target(q_next, state[:, 1:], layout, z)
+        targets = td_targets(reward, terminated, filled, target_tot, gamma, td_lambda)
+    loss = masked_td_loss(q_tot, targets, filled, n_tasks)
+    return loss, (q_tot.detach() * filled).sum() / filled.sum()

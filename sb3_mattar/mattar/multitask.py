@@ -28,8 +28,7 @@ from sb3_mattar.mattar.base import TeamAlgorithm
 from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches
 from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buffers, save_checkpoint
 from sb3_mattar.mattar.hyperparameters import validate_learner
-from sb3_mattar.mattar.losses import masked_td_loss, td_targets
-from sb3_mattar.mattar.networks import MASKED_LOGIT
+from sb3_mattar.mattar.losses import team_td_loss
 from sb3_mattar.mattar.policies import PINPolicy, with_pin_defaults
 from sb3_mattar.mattar.rollout import TaskRunner, collect_rollout, group_by_layout, log_rollouts
 from sb3_mattar.mattar.task_registry import source_representation
@@ -56,6 +55,9 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
     :param learning_rate: learning rate (constant or schedule of the remaining progress).
     :param buffer_size: episodes kept per task.
     :param batch_size: episodes sampled per task per update.
+    :param batch_agents: if given, caps a batch's agent-episodes: a task with n agents samples
+        ``min(batch_size, max(1, batch_agents // n))`` episodes. With 128 and batch 32, a 9-agent
+        update (14 episodes) costs about what a 4-agent one does instead of 3-5x.
     :param gamma: discount factor.
     :param target_update_interval: episodes (over all tasks) between hard target network updates.
     :param exploration_initial_eps: initial epsilon of epsilon-greedy.
@@ -85,6 +87,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         learning_rate: float | Schedule = 5e-4,
         buffer_size: int = 5000,
         batch_size: int = 32,
+        batch_agents: int | None = None,
         gamma: float = 0.99,
         target_update_interval: int = 200,
         exploration_initial_eps: float = 1.0,
@@ -133,6 +136,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         )
         self.buffer_size = buffer_size
         self.batch_size = batch_size
+        self.batch_agents = batch_agents
         self.gamma = gamma
         self.target_update_interval = target_update_interval
         self.exploration_initial_eps = exploration_initial_eps
@@ -330,7 +334,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         task_ids = [runner.info.task_id] if self.update_schedule == "per_task" else None
         learners = [runner] if task_ids else list(self._runners.values())
         # training starts once a buffer holds a batch; episodes before that owe no updates
-        if any(r.buffer.can_sample(self.batch_size) for r in learners):
+        if any(r.buffer.can_sample(self.task_batch_size(r.info.task_id)) for r in learners):
             self._gradient_step_debt += n_episodes * self.gradient_steps
             n_steps = int(self._gradient_step_debt)
             if n_steps > 0:
@@ -341,6 +345,12 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
             self._episodes_since_target_update %= self.target_update_interval
             self.policy.update_target()
 
+    def task_batch_size(self, task_id: str) -> int:
+        """Episodes of ``task_id`` in one update: ``batch_size``, capped by ``batch_agents`` over its team size."""
+        if self.batch_agents is None:
+            return self.batch_size
+        return min(self.batch_size, max(1, self.batch_agents // self._runner(task_id).info.layout.n_agents))
+
     def train(self, gradient_steps: int, batch_size: int | None = None, task_ids: Sequence[str] | None = None) -> None:
         """``gradient_steps`` updates; each sums the TD losses of a batch from each of the tasks' buffers.
 
@@ -348,23 +358,29 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         as one batch, each sample with its own task's z: the same loss, far fewer small ops.
 
         :param gradient_steps: number of updates.
-        :param batch_size: episodes per task per update (default ``batch_size``).
+        :param batch_size: episodes per task per update (default: :meth:`task_batch_size` of each task).
         :param task_ids: the tasks whose buffers feed every update (default: every training task).
         """
         check_int(gradient_steps, "gradient_steps", low=0, what="updates to run")
-        batch_size = self.batch_size if batch_size is None else check_int(batch_size, "batch_size", low=1)
+        if batch_size is not None:
+            check_int(batch_size, "batch_size", low=1)
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         chosen = self._runners.values() if task_ids is None else [self._runner(k) for k in task_ids]
-        groups = group_by_layout([r for r in chosen if r.buffer.can_sample(batch_size)])
-        z_groups = [self._group_z(group, batch_size) for group in groups]
+        sizes = {r.info.task_id: batch_size or self.task_batch_size(r.info.task_id) for r in chosen}
+        groups = group_by_layout([r for r in chosen if r.buffer.can_sample(sizes[r.info.task_id])])
+        # tasks of one group share a layout, hence a team size and a batch size
+        group_sizes = [sizes[group[0].info.task_id] for group in groups]
+        z_groups = [self._group_z(group, n) for group, n in zip(groups, group_sizes, strict=True)]
+        if not groups:  # no buffer holds a batch yet: nothing to learn from
+            return
         params = self.policy.online_parameters()
         losses, q_taken = [], []
         for _ in range(gradient_steps):
             loss = th.zeros((), device=self.device)
             group_losses = []
-            for group, z in zip(groups, z_groups, strict=True):
-                batch = concat_batches([runner.buffer.sample(batch_size, self._rng) for runner in group])
+            for group, z, n in zip(groups, z_groups, group_sizes, strict=True):
+                batch = concat_batches([runner.buffer.sample(n, self._rng) for runner in group])
                 group_loss, q_mean = self._td_loss(batch, group[0].info.layout, z, n_tasks=len(group))
                 loss = loss + group_loss
                 group_losses.append(group_loss)
@@ -407,25 +423,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
     def _td_loss(
         self, batch: EpisodeBatch, layout: EntityLayout, z: th.Tensor | None, n_tasks: int = 1
     ) -> tuple[th.Tensor, th.Tensor]:
-        """Masked double-Q TD loss of a batch of episodes (``n_tasks`` tasks of one layout, stacked in
-        equal parts), summed over the tasks, each task's loss averaged over its own filled steps; and
-        the mean chosen Q_tot."""
-        policy = self.policy
-        obs, state, avail = (x.to(self.device) for x in (batch.obs, batch.state, batch.avail))
-        actions, reward, terminated, filled = (x.to(self.device) for x in batch[3:])
-        prev = policy.agent_net.previous_actions(actions)  # None unless the network reads them
-        q, _ = policy.agent_net(obs, layout, z, prev_actions=prev)  # [B, T+1, n, A], online over the whole sequence
-        q_taken = q[:, :-1].gather(-1, actions.unsqueeze(-1)).squeeze(-1)
-        q_tot = policy.mixer(q_taken, state[:, :-1], layout, z)
-        with th.no_grad():
-            q_target, _ = policy.agent_net_target(obs, layout, z, prev_actions=prev)
-            # double Q: the online network picks the next action among the available ones
-            next_actions = q[:, 1:].detach().masked_fill(~avail[:, 1:], MASKED_LOGIT).argmax(-1, keepdim=True)
-            q_next = q_target[:, 1:].gather(-1, next_actions).squeeze(-1)
-            target_tot = policy.mixer_target(q_next, state[:, 1:], layout, z)
-            targets = td_targets(reward, terminated, filled, target_tot, self.gamma, self.td_lambda)
-        loss = masked_td_loss(q_tot, targets, filled, n_tasks)
-        return loss, (q_tot.detach() * filled).sum() / filled.sum()
+        """The TD loss of a batch and its mean chosen Q_tot (:func:`~sb3_mattar.mattar.losses.team_td_loss`)."""
+        return team_td_loss(self.policy, batch, layout, z, self.gamma, self.td_lambda, n_tasks, self.device)
 
     def dump_logs(self) -> None:
         """Write the rollout statistics (overall and per task) and the time figures."""
