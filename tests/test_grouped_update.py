@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch as th
 
 from sb3_mattar import MATTAR
 from sb3_mattar.mattar.buffers import concat_batches
+from sb3_mattar.mattar.multitask import MultiTaskValueDecomposition
 
 
 def test_stacked_loss_equals_sum_of_task_losses():
@@ -42,3 +44,37 @@ def test_stacked_loss_equals_sum_of_task_losses():
     # and z really differs per task inside the stacked batch
     z = model._group_z(runners, 4)
     assert not th.equal(z[0], z[4])
+
+
+def test_batch_agents_caps_each_tasks_batch():
+    """``batch_agents`` sizes a task's batch by its team size; the updates sample exactly those sizes."""
+    sources = ["mattar/Spread-2-v0", "mattar/Spread-4-v0"]
+    model = MultiTaskValueDecomposition(
+        "PINPolicy", sources, n_envs=4, batch_size=6, batch_agents=12, buffer_size=40, use_task_rep=False, seed=0
+    )
+    assert [model.task_batch_size(t) for t in sources] == [6, 3]  # min(6, 12 // 2), min(6, 12 // 4)
+    model.gradient_steps = 1e-9  # fill the buffers without updates
+    model.learn(1200)
+    sampled: list[tuple[str, int]] = []
+    for task_id in sources:
+        buffer = model.get_task_buffer(task_id)
+        original = buffer.sample
+
+        def spy(n, rng, _task=task_id, _sample=original):
+            sampled.append((_task, n))
+            return _sample(n, rng)
+
+        buffer.sample = spy
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.train(1, task_ids=[sources[1]])
+    model.train(1)
+    assert sampled == [(sources[1], 3), (sources[0], 6), (sources[1], 3)]
+    assert any(not th.equal(a, b) for a, b in zip(before, model.policy.parameters(), strict=True))
+    # without it, every task samples batch_size episodes
+    model.batch_agents = None
+    assert [model.task_batch_size(t) for t in sources] == [6, 6]
+
+
+def test_batch_agents_is_validated():
+    with pytest.raises(ValueError, match="batch_agents"):
+        MultiTaskValueDecomposition("PINPolicy", ["mattar/Spread-2-v0"], batch_agents=0, n_envs=2)
