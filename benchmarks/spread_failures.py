@@ -1,5 +1,9 @@
 """Why greedy episodes fail on a grid task: frozen teams (deadlocks) against teams that keep moving.
 
+For the failed episodes it also reports how far the team got: the agents matched one-to-one to
+landmarks within reach at the last step (``matched``: a histogram), and how many distinct cells an
+agent visited over the last ``--window`` steps (``cells_visited``: 1 is standing still).
+
 Loads a model or a training checkpoint, runs ``--episodes`` greedy episodes of each task in one batch
 and, for the failed ones, counts the episodes whose agents all stood still over the last ``--window``
 steps and the share of agents that did. ``--breaker`` also reruns the episodes with a tie breaker: an
@@ -18,6 +22,7 @@ import argparse
 import json
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from sb3_mattar import MATTAR
 from sb3_mattar.common.utils import torch_threads
@@ -32,7 +37,7 @@ def run_episodes(model: MATTAR, task: str, n: int, seed: int, breaker: bool, win
     obs, state = env.reset(), None
     starts, done, success = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, bool)
     failed_move = np.zeros((n, core.n_agents), bool)
-    cells = []
+    cells, reach = [], []
     for _ in range(core.episode_limit):
         actions, state = model.predict(obs, state, starts, deterministic=True, task_id=task)
         if breaker:
@@ -40,6 +45,7 @@ def run_episodes(model: MATTAR, task: str, n: int, seed: int, breaker: bool, win
                 actions[i, j] = rng.choice(np.flatnonzero(obs["action_mask"][i, j]))
         before = core.agent_cells.copy()
         cells.append(before)
+        reach.append(core._reach_matrix().copy())  # [n, agents, landmarks] before this step
         obs, _, dones, infos = env.step(actions)
         failed_move = (core.agent_cells == before) & (actions != 0) & ~dones[:, None]
         for i in np.flatnonzero(dones & ~done):
@@ -48,12 +54,22 @@ def run_episodes(model: MATTAR, task: str, n: int, seed: int, breaker: bool, win
     history = np.stack(cells)  # [T, n, agents]: cells during each copy's first episode (and after)
     fails = np.flatnonzero(~success)
     still = (history[-window:, fails] == history[-1, fails]).all(0)  # [fails, agents]
+    visited = [len(set(history[-window:, i, a])) for i in fails for a in range(core.n_agents)]
+    matched = [_matched(reach[-1][i]) for i in fails]
     return {
         "success": float(success.mean()),
         "failures": int(len(fails)),
         "frozen_teams": float(still.all(1).mean()) if len(fails) else None,
         "frozen_agents": float(still.mean()) if len(fails) else None,
+        "cells_visited": float(np.mean(visited)) if len(fails) else None,
+        "matched": {str(k): matched.count(k) for k in sorted(set(matched))},
     }
+
+
+def _matched(reach: np.ndarray) -> int:
+    """Agents matched one-to-one to landmarks within reach (``reach [agents, landmarks]``, a maximum matching)."""
+    rows, cols = linear_sum_assignment(reach, maximize=True)
+    return int(reach[rows, cols].sum())
 
 
 def main() -> None:
