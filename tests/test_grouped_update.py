@@ -78,3 +78,12 @@ def test_batch_agents_caps_each_tasks_batch():
 def test_batch_agents_is_validated():
     with pytest.raises(ValueError, match="batch_agents"):
         MultiTaskValueDecomposition("PINPolicy", ["mattar/Spread-2-v0"], batch_agents=0, n_envs=2)
+
+
+def test_train_before_any_batch_does_nothing():
+    """``train()`` before a buffer holds a batch changes nothing (it used to raise inside autograd)."""
+    model = MultiTaskValueDecomposition("PINPolicy", ["mattar/Spread-2-v0"], n_envs=2, batch_size=4, use_task_rep=False)
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.train(3)
+    assert model._n_updates == 0
+    assert all(th.equal(a, b) for a, b in zip(before, model.policy.parameters(), strict=True))

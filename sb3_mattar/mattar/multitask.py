@@ -369,11 +369,11 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         chosen = self._runners.values() if task_ids is None else [self._runner(k) for k in task_ids]
         sizes = {r.info.task_id: batch_size or self.task_batch_size(r.info.task_id) for r in chosen}
         groups = group_by_layout([r for r in chosen if r.buffer.can_sample(sizes[r.info.task_id])])
+        if not groups:  # no buffer holds a batch yet: nothing to learn from
+            return
         # tasks of one group share a layout, hence a team size and a batch size
         group_sizes = [sizes[group[0].info.task_id] for group in groups]
         z_groups = [self._group_z(group, n) for group, n in zip(groups, group_sizes, strict=True)]
-        if not groups:  # no buffer holds a batch yet: nothing to learn from
-            return
         params = self.policy.online_parameters()
         losses, q_taken = [], []
         for _ in range(gradient_steps):
