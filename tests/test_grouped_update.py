@@ -82,7 +82,11 @@ def test_batch_agents_is_validated():
 
 def test_train_before_any_batch_does_nothing():
     """``train()`` before a buffer holds a batch changes nothing (it used to raise inside autograd)."""
-    model = MultiTaskValueDecomposition("PINPolicy", ["mattar/Spread-2-v0"], n_envs=2, batch_size=4, use_task_rep=False)
+    model = MultiTaskValueDecomposition(
+        "PINPolicy", ["mattar/Spread-2-v0"], n_envs=2, batch_size=40, buffer_size=100, use_task_rep=False, seed=0
+    )
+    model.learn(200)  # a few episodes: fewer than a batch
+    assert 0 < len(model.get_task_buffer("mattar/Spread-2-v0")) < 40
     before = [p.detach().clone() for p in model.policy.parameters()]
     model.train(3)
     assert model._n_updates == 0
