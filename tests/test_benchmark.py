@@ -325,6 +325,16 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
         if result["spec"]["method"] == "mattar":
             mu = result["figures"]["task_reps"][config["unseen"][0]]["weights"]
             assert set(mu) == set(config["sources"]) and sum(mu.values()) == pytest.approx(1.0, abs=1e-4)
+            # the paper's mu objective on the same samples, evaluated zero-shot beside the default's
+            paper = result["figures"]["objectives"]["paper"]
+            assert paper["transfer_kwargs"] == {"lambda_loc": 0.0}
+            assert set(paper["eval"]) == set(config["unseen"])
+            assert sum(paper["task_reps"][config["unseen"][0]]["weights"].values()) == pytest.approx(1.0, abs=1e-4)
+        else:
+            assert result["figures"]["objectives"] is None
+    with open(os.path.join(out, "report.md")) as f:
+        section = f.read().split("mu's objective with and without the locality term")[1]
+    assert re.search(r"\| MATTAR, the paper's objective \(lambda_loc = 0\) \| \d\.\d\d ± ", section), section
 
     # the fine-tuning comparison, from the trained MATTAR model of the transfer benchmark
     ft_out = str(tmp_path / "finetune")

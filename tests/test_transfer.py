@@ -101,6 +101,27 @@ def test_lambda_loc_reaches_the_inference(trained):
         trained.transfer_kwargs["lambda_loc"] = 1.0
 
 
+def test_transfer_kwargs_of_one_call_override_the_models(trained):
+    data = trained.collect_transfer_data("mattar/Navigation-unseen-1-v0", steps=800, seed=1)
+    assert isinstance(data, TransitionData) and len(data.obs) >= 800
+    # the same samples again for the same seed, so objectives compare on one data set
+    np.testing.assert_array_equal(trained.collect_transfer_data("mattar/Navigation-unseen-1-v0", 800, seed=1).obs, data.obs)
+    try:
+        trained.transfer_kwargs["lambda_loc"] = 0.0
+        paper = trained.infer_task_representation(data, n_updates=20, seed=0)
+    finally:
+        trained.transfer_kwargs["lambda_loc"] = 1.0
+    own = trained.infer_task_representation(data, n_updates=20, seed=0)
+    override = trained.infer_task_representation(data, n_updates=20, seed=0, transfer_kwargs={"lambda_loc": 0.0})
+    assert override.loss_curve == pytest.approx(paper.loss_curve, rel=1e-6)
+    assert override.loss_curve != pytest.approx(own.loss_curve, rel=1e-6)
+    assert trained.transfer_kwargs["lambda_loc"] == 1.0  # the call left the model's setting alone
+    with pytest.raises(ValueError, match="transfer_kwargs has no setting"):
+        trained.infer_task_representation(data, n_updates=2, transfer_kwargs={"lambda_locality": 0.0})
+    with pytest.raises(ValueError, match="transfer_kwargs must be a dict"):
+        trained.adapt(data, n_updates=2, transfer_kwargs=[("lambda_loc", 0.0)])
+
+
 def test_save_load_keeps_adapted_tasks_exactly(trained, tmp_path):
     rep = trained.adapt("mattar/Navigation-unseen-3-v0", steps=1000)
     path = tmp_path / "adapted.zip"

@@ -31,6 +31,8 @@ DEFAULT_CHECKPOINT_S = 600.0
 METRICS = ("success_rate", "mean_return", "mean_length")
 # Offset of the evaluation envs' seeds, so evaluation never replays the training envs' episodes.
 EVAL_SEED_OFFSET = 100_000
+# The paper's mu objective (no locality term), compared on every MATTAR run whose own objective differs.
+PAPER_OBJECTIVE = {"lambda_loc": 0.0}
 
 
 def evaluate_task(model: Any, task: str, n_episodes: int, seed: int, z: np.ndarray | None = None) -> dict[str, float]:
@@ -154,6 +156,17 @@ def adapt(model: Any, task: str, spec: RunSpec) -> dict[str, Any]:
     return model.adapt(task, steps=spec.adapt_steps, seed=spec.seed).to_dict()
 
 
+def adapt_both_objectives(model: Any, task: str, spec: RunSpec) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Adapt with the model's objective and infer z with the paper's (``lambda_loc=0``), on the same samples.
+
+    :return: the registered representation and the paper objective's one (not registered), as dicts.
+    """
+    data = model.collect_transfer_data(task, steps=spec.adapt_steps, seed=spec.seed)
+    rep = model.adapt(data, seed=spec.seed).to_dict()
+    paper = model.infer_task_representation(data, seed=spec.seed, transfer_kwargs=PAPER_OBJECTIVE).to_dict()
+    return rep, paper
+
+
 def learn_on(model: Any, task: str, steps: int, callback: BaseCallback) -> None:
     """Fine-tune ``model`` on ``task`` for ``steps`` env steps, the task's z fixed (paper Section 4.2)."""
     model.learn(steps, callback=callback, env=task)  # a task registered by adapt() keeps its z
@@ -202,7 +215,13 @@ def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
     timing = dict(trained["timing_s"])
 
     start = time.perf_counter()
-    reps = {task: adapt(model, task, spec) for task in spec.unseen} if method.adapts else {}
+    compare = method.key == "mattar" and model.transfer_kwargs["lambda_loc"] != PAPER_OBJECTIVE["lambda_loc"]
+    reps, paper_reps = {}, {}
+    for task in spec.unseen if method.adapts else ():
+        if compare:
+            reps[task], paper_reps[task] = adapt_both_objectives(model, task, spec)
+        else:
+            reps[task] = adapt(model, task, spec)
     timing["adapt"] = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -213,9 +232,19 @@ def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
     if method.key == "mattar":
         evals["zero_task_rep"] = {t: evaluate_task(model, t, spec.eval_episodes, eval_seed, z=zero) for t in tasks}
     timing["eval"] = time.perf_counter() - start
+    objectives = None
+    if paper_reps:
+        z_of = {t: np.asarray(rep["z"], dtype=np.float32) for t, rep in paper_reps.items()}
+        paper_eval = {t: evaluate_task(model, t, spec.eval_episodes, eval_seed, z=z) for t, z in z_of.items()}
+        # the same model, samples and evaluation episodes: only mu's objective differs
+        objectives = {
+            "own": {"transfer_kwargs": dict(model.transfer_kwargs)},
+            "paper": {"transfer_kwargs": dict(PAPER_OBJECTIVE), "task_reps": paper_reps, "eval": paper_eval},
+        }
     return {
         "eval": evals,
         "task_reps": reps,
+        "objectives": objectives,
         "curve": trained["curve"],
         "timing_s": timing,
         "throughput": trained.get("throughput"),

@@ -69,8 +69,51 @@ def summarise_transfer(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
                 if reps and reps[0].get(field):
                     sources = list(reps[0][field])
                     entry[field][unseen] = {s: mean_std([rep[field][s] for rep in reps]) for s in sources}
+        if key == "mattar":
+            entry["objectives"] = summarise_objectives(own)
         summary[key] = entry
     return summary
+
+
+def summarise_objectives(runs: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
+    """The paper's mu objective beside the model's own, over the runs that measured both (None: none did).
+
+    :return: ``{"own_lambda_loc", "success_rate": {unseen: mean_std}, "paper_success_rate": ...,
+        "paper_weights": {unseen: {source: mean_std}}, "seeds"}``; both success rates come from the same runs.
+    """
+    runs = [run for run in runs if run["figures"].get("objectives")]
+    if not runs:
+        return None
+    unseen = list(runs[0]["figures"]["objectives"]["paper"]["eval"])
+    paper = [run["figures"]["objectives"]["paper"] for run in runs]
+    sources = list(paper[0]["task_reps"][unseen[0]]["weights"]) if unseen else []
+    return {
+        "own_lambda_loc": runs[0]["figures"]["objectives"]["own"]["transfer_kwargs"]["lambda_loc"],
+        "seeds": sorted(run["spec"]["seed"] for run in runs),
+        "success_rate": {u: mean_std([run["figures"]["eval"]["mattar"][u]["success_rate"] for run in runs]) for u in unseen},
+        "paper_success_rate": {u: mean_std([p["eval"][u]["success_rate"] for p in paper]) for u in unseen},
+        "paper_weights": {u: {s: mean_std([p["task_reps"][u]["weights"][s] for p in paper]) for s in sources} for u in unseen},
+    }
+
+
+def objectives_lines(objectives: dict[str, Any], sources: Sequence[str]) -> list[str]:
+    """The report section comparing mu's objectives: zero-shot success, then the paper objective's mu."""
+    unseen = list(objectives["success_rate"])
+    own = f"MATTAR, with locality (lambda_loc = {objectives['own_lambda_loc']:g})"
+    lines = [_row([""] + [task_label(u) for u in unseen]), _row(["---"] * (len(unseen) + 1))]
+    for label, key in ((own, "success_rate"), ("MATTAR, the paper's objective (lambda_loc = 0)", "paper_success_rate")):
+        cells = [_fmt(objectives[key][u]["mean"], objectives[key][u]["std"]) for u in unseen]
+        lines.append(_row([label, *cells]))
+    return [
+        f"Same trained models, same adaptation samples and evaluation episodes (seeds {objectives['seeds']}); "
+        "only mu's objective differs.",
+        "",
+        *lines,
+        "",
+        "mu under the paper's objective:",
+        "",
+        weights_table(objectives["paper_weights"], sources),
+    ]
 
 
 def _fmt(mean: float | None, std: float | None, spec: str = ".2f") -> str:
@@ -278,19 +321,33 @@ def transfer_report(summary: dict[str, Any], config: dict[str, Any]) -> str:
             "at two learning-curve points in a row (`--stop-when-solved`).",
         ]
     for key, entry in summary.items():
-        if not entry["weights"]:
-            continue
+        parts += _representation_sections(key, entry, family, sources)
+    return "\n".join(parts) + "\n"
+
+
+def _representation_sections(key: str, entry: dict[str, Any], family: str, sources: Sequence[str]) -> list[str]:
+    """A row's mu (Table 6), forward-model errors, objective comparison and case study (empty without mu)."""
+    if not entry["weights"]:
+        return []
+    mattar = key == "mattar"
+    parts = [
+        "",
+        f"## Learned mu per unseen task ({entry['label']}; the paper's Table 6)",
+        "",
+        weights_table(entry["weights"], sources, paper=paper_weights_for(family, sources) if mattar else None),
+        "",
+        *([*paper_weights_lines(family), ""] if mattar and family in PAPER_WEIGHTS else []),
+        f"## Forward-model error per source task under the unseen task's z ({entry['label']}; Figure 3a)",
+        "",
+        weights_table(entry["source_errors"], sources, ".3g") if entry["source_errors"] else MISSING,
+    ]
+    if entry.get("objectives"):
         parts += [
             "",
-            f"## Learned mu per unseen task ({entry['label']}; the paper's Table 6)",
+            "## Zero-shot success on the unseen tasks: mu's objective with and without the locality term",
             "",
-            weights_table(entry["weights"], sources, paper=paper_weights_for(family, sources) if key == "mattar" else None),
-            "",
-            *([*paper_weights_lines(family), ""] if key == "mattar" and family in PAPER_WEIGHTS else []),
-            f"## Forward-model error per source task under the unseen task's z ({entry['label']}; Figure 3a)",
-            "",
-            weights_table(entry["source_errors"], sources, ".3g") if entry["source_errors"] else MISSING,
+            *objectives_lines(entry["objectives"], sources),
         ]
-        if family == "navigation" and key == "mattar":
-            parts += ["", "## Case study", "", *case_study_lines(entry["weights"], entry["source_errors"])]
-    return "\n".join(parts) + "\n"
+    if family == "navigation" and mattar:
+        parts += ["", "## Case study", "", *case_study_lines(entry["weights"], entry["source_errors"])]
+    return parts

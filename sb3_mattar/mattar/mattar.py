@@ -18,9 +18,9 @@ from stable_baselines3.common.utils import configure_logger
 
 from sb3_mattar.common.tasks import get_layout, task_episode_limit, task_id_of
 from sb3_mattar.common.utils import moved_attribute, with_torch_threads
-from sb3_mattar.common.validation import check_int
+from sb3_mattar.common.validation import check_int, check_optional_dict
 from sb3_mattar.mattar.explainer import RepresentationExplainer
-from sb3_mattar.mattar.hyperparameters import DEPRECATED_NAMES, grouped_settings, validate_representation
+from sb3_mattar.mattar.hyperparameters import DEPRECATED_NAMES, full_group, grouped_settings, validate_representation
 from sb3_mattar.mattar.multitask import MultiTaskValueDecomposition
 from sb3_mattar.mattar.phase1 import SOURCE_ERROR_SAMPLES, Phase1Source, held_out_steps, run_phase1
 from sb3_mattar.mattar.policies import PINPolicy
@@ -168,10 +168,15 @@ class MATTAR(MultiTaskValueDecomposition):
         seed: int | None = None,
         n_updates: int | None = None,
         progress_bar: bool = False,
+        transfer_kwargs: dict[str, Any] | None = None,
     ) -> TaskRepresentation:
         """Infer a task's z = sum_i mu_i z_i with the explainer frozen (paper Section 2.1), without
         registering it (see :meth:`adapt`); the objective is ``transfer_kwargs``' (see
         :func:`~sb3_mattar.mattar.transfer.infer_task_representation`).
+
+        To compare objectives on the same samples, collect them once with
+        :meth:`collect_transfer_data` and pass the data with a different ``transfer_kwargs``, e.g.
+        ``dict(lambda_loc=0.0)`` for the paper's objective.
 
         :param env_or_data: the task (env id, TeamEnv, PettingZoo env, VecEnv) or its
             :class:`~sb3_mattar.mattar.transitions.TransitionData`.
@@ -179,12 +184,28 @@ class MATTAR(MultiTaskValueDecomposition):
         :param seed: seed of collection and inference (default: the model's).
         :param n_updates: optimisation steps on mu (default ``transfer_kwargs["updates"]``).
         :param progress_bar: show progress bars (at ``verbose >= 1`` a line per stage is printed either way).
+        :param transfer_kwargs: settings of this call that override the model's ``transfer_kwargs``
+            (same keys, :class:`~sb3_mattar.mattar.hyperparameters.TransferConfig`); the model is unchanged.
         :return: the :class:`TaskRepresentation` (``weights``, ``z``, ``loss_curve``, ``source_errors``).
+        """
+        data = self.collect_transfer_data(env_or_data, steps, seed, progress_bar)
+        return self._infer(data, seed, n_updates, progress_bar, transfer_kwargs)
+
+    def collect_transfer_data(
+        self, env_or_data: Any, steps: int = 50_000, seed: int | None = None, progress_bar: bool = False
+    ) -> TransitionData:
+        """The random-policy transitions :meth:`adapt` and :meth:`infer_task_representation` fit mu on.
+
+        :param env_or_data: the task (env id, TeamEnv, PettingZoo env, VecEnv); data is checked and returned.
+        :param steps: random-policy env steps to collect (paper: 50k).
+        :param seed: seed of the collection (default: the model's).
+        :param progress_bar: show a progress bar.
+        :return: the :class:`~sb3_mattar.mattar.transitions.TransitionData`, to pass to either method.
         """
         data, vec_env = self._transfer_data(env_or_data, steps, seed, progress_bar)
         if vec_env is not None and vec_env is not env_or_data:
             vec_env.close()
-        return self._infer(data, seed, n_updates, progress_bar)
+        return data
 
     @with_torch_threads
     def adapt(
@@ -194,6 +215,7 @@ class MATTAR(MultiTaskValueDecomposition):
         seed: int | None = None,
         n_updates: int | None = None,
         progress_bar: bool = False,
+        transfer_kwargs: dict[str, Any] | None = None,
     ) -> TaskRepresentation:
         """Transfer to a (possibly unseen) task: collect, infer its z, register it for ``predict`` / ``evaluate``.
 
@@ -207,10 +229,11 @@ class MATTAR(MultiTaskValueDecomposition):
         :param seed: seed of collection and inference (default: the model's).
         :param n_updates: optimisation steps on mu (default ``transfer_kwargs["updates"]``).
         :param progress_bar: show progress bars (at ``verbose >= 1`` a line per stage is printed either way).
+        :param transfer_kwargs: settings of this call that override the model's ``transfer_kwargs``.
         :return: the :class:`TaskRepresentation`.
         """
         data, vec_env = self._transfer_data(env, steps, seed, progress_bar)
-        rep = self._infer(data, seed, n_updates, progress_bar)
+        rep = self._infer(data, seed, n_updates, progress_bar, transfer_kwargs)
         info = self.task_registry.get(rep.task_id)
         if info is not None and info.is_source:
             warnings.warn(f"{rep.task_id!r} is a source task: its fixed z is kept, the inferred one is only returned")
@@ -253,8 +276,16 @@ class MATTAR(MultiTaskValueDecomposition):
             print(f"Transfer: collecting {steps} random-policy steps on {task_id}")
         return collect_random_transitions(vec_env, steps, seed=seed, progress_bar=progress_bar, task_id=task_id), vec_env
 
-    def _infer(self, data: TransitionData, seed: int | None, n_updates: int | None, progress_bar: bool) -> TaskRepresentation:
-        t, p = self.transfer_kwargs, self.phase1_kwargs
+    def _infer(
+        self,
+        data: TransitionData,
+        seed: int | None,
+        n_updates: int | None,
+        progress_bar: bool,
+        overrides: dict[str, Any] | None = None,
+    ) -> TaskRepresentation:
+        check_optional_dict(overrides, "transfer_kwargs")
+        t, p = full_group("transfer_kwargs", {**self.transfer_kwargs, **(overrides or {})}), self.phase1_kwargs
         n_updates = t["updates"] if n_updates is None else check_int(n_updates, "n_updates", low=1, what="steps on mu")
         source_zs = {task_id: info.z for task_id, info in self.task_registry.items() if info.is_source}
         if self.verbose >= 1:
