@@ -7,10 +7,12 @@ on the tiny profile through the command line.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import re
 import sys
+import weakref
 
 import numpy as np
 import pytest
@@ -245,6 +247,37 @@ def test_failed_run_does_not_lose_the_others(tmp_path):
         transfer_benchmark(out, tiny_config(seeds=2, methods=["mattar"]), run_fn=failing_run, progress=False)
     assert os.path.exists(os.path.join(out, "runs", "mattar_seed0", "result.json"))
     assert not os.path.exists(os.path.join(out, "runs", "mattar_seed1", "result.json"))
+
+
+class _Cyclic:
+    """Stands for a trained model: it refers to itself, so only the cyclic collector frees it."""
+
+    def __init__(self) -> None:
+        self.me = self
+
+
+_RUN_MODELS: list[weakref.ref] = []
+
+
+def cyclic_model_run(spec: RunSpec, folder: str) -> dict:
+    _RUN_MODELS.append(weakref.ref(_Cyclic()))
+    return fake_transfer_run(spec, folder)
+
+
+def test_a_finished_runs_model_is_freed_before_the_next_run(tmp_path):
+    """Runs one after the other in one process (``--n-jobs 1``) must not keep the finished runs' models."""
+    _RUN_MODELS.clear()
+    was_enabled = gc.isenabled()
+    gc.disable()  # as when the automatic collector has not come round yet
+    try:
+        transfer_benchmark(
+            str(tmp_path / "gc"), tiny_config(seeds=2, methods=["mattar"]), run_fn=cyclic_model_run, progress=False
+        )
+        assert len(_RUN_MODELS) == 2
+        assert [ref() for ref in _RUN_MODELS] == [None, None]
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def test_parallel_processes_match_sequential(tmp_path):

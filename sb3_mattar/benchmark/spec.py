@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import os
 import subprocess
@@ -168,7 +169,13 @@ def execute(run_fn: RunFn, spec: RunSpec, folder: str) -> dict[str, Any]:
     """
     os.makedirs(folder, exist_ok=True)
     start = time.perf_counter()
-    figures = run_fn(spec, folder)
+    try:
+        figures = run_fn(spec, folder)
+    finally:
+        # A model holds reference cycles, so it outlives the run until the cyclic collector runs, and in a
+        # long process full of long-lived objects that can take many runs: SMAX runs one after the other
+        # held 17 GB of finished runs' buffers. Collect now, so the next run starts with the memory free.
+        gc.collect()
     return {
         "complete": True,
         "spec": spec.to_dict(),
