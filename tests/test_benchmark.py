@@ -425,3 +425,19 @@ def test_cli_help_shows_defaults_profiles_and_families(capsys):
     for family in ("spread", "gather", "navigation", "smax-marines", "smax-sz"):
         assert f"\n  {family} " in out, family
     assert "5 seed(s), 2,000,000 training steps, 50,000 adaptation steps" in out
+
+
+def test_git_commit_is_the_one_the_process_started_with(monkeypatch):
+    """A commit made while a grid runs must not be recorded for the code imported before it."""
+    from sb3_mattar.benchmark import spec as spec_module
+
+    spec_module.git_commit.cache_clear()
+    first = spec_module.git_commit()
+
+    def moved_on(*args, **kwargs):
+        raise AssertionError("git was asked again")
+
+    monkeypatch.setattr(spec_module.subprocess, "run", moved_on)
+    assert spec_module.git_commit() == first
+    if first is not None:
+        assert re.fullmatch(r"[0-9a-f]{40}(-dirty)?", first)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import gc
 import json
 import os
@@ -142,15 +143,25 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+@functools.lru_cache(maxsize=1)
 def git_commit() -> str | None:
-    """The git commit of the sb3_mattar checkout, or None outside a git checkout."""
+    """The git commit of the sb3_mattar checkout this process imported, or None outside a git checkout.
+
+    Read once per process, at the first call (the benchmark makes it when a grid starts): a commit made while a
+    long grid runs must not be recorded for code the process imported before it. ``-dirty`` is appended when
+    tracked files differed from that commit.
+    """
     here = os.path.dirname(os.path.abspath(__file__))
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=here, capture_output=True, text=True, timeout=10, check=True).stdout
+
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10, check=True)
+        commit = git("rev-parse", "HEAD").strip()
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no").strip())
     except (OSError, subprocess.SubprocessError):
         return None
-    commit = out.stdout.strip()
-    return commit or None
+    return (commit + "-dirty" if dirty else commit) or None
 
 
 # A run function: does one run, may write files (a saved model) into the folder it is given,
