@@ -110,3 +110,24 @@ def test_paper_spread_sources_fit_in_2_gib():
         for n, lim in ((2, 50), (4, 50), (7, 70), (9, 70))
     )
     assert half < 0.55 * total
+
+
+def test_buffers_larger_than_memory_warn_at_the_start(monkeypatch):
+    """Rings are touched only as episodes arrive: a too large buffer_size must be said before the run, not
+    found by the OOM killer hours later."""
+    import warnings
+
+    from sb3_mattar.mattar import buffers as buffers_module
+    from sb3_mattar.mattar.multitask import MultiTaskValueDecomposition
+
+    per_episode = EpisodeBuffer.episode_bytes(get_layout(make_team_vec_env("mattar/Spread-2-v0")), 50)
+    ring = 100 * per_episode  # buffer_size=100 below
+    monkeypatch.setattr(buffers_module, "physical_memory_bytes", lambda: 3 * ring)  # two rings > half of RAM
+    with pytest.warns(UserWarning, match=r"episode buffers of 2 task\(s\) take .*buffer_size=100 .*obs_dtype='float16'"):
+        MultiTaskValueDecomposition(
+            "PINPolicy", ["mattar/Spread-2-v0"] * 1 + ["mattar/Spread-3-v0"], buffer_size=100, n_envs=1
+        )
+    monkeypatch.setattr(buffers_module, "physical_memory_bytes", lambda: 100 * ring)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        MultiTaskValueDecomposition("PINPolicy", ["mattar/Spread-2-v0"], buffer_size=100, n_envs=1)

@@ -8,6 +8,9 @@ assignment. Nothing is allocated per step.
 
 from __future__ import annotations
 
+import os
+import warnings
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -254,3 +257,37 @@ def concat_batches(batches: list[EpisodeBatch]) -> EpisodeBatch:
 
     lengths = {"obs": t_max + 1, "state": t_max + 1, "avail": t_max + 1}
     return EpisodeBatch(*(th.cat([pad(getattr(b, f), lengths.get(f, t_max)) for b in batches]) for f in EpisodeBatch._fields))
+
+
+def physical_memory_bytes() -> int | None:
+    """This machine's RAM in bytes, or None where the OS does not say (``os.sysconf``)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def _size(n_bytes: float) -> str:
+    return f"{n_bytes / 2**30:.1f} GiB" if n_bytes >= 2**30 else f"{n_bytes / 2**20:.1f} MiB"
+
+
+def warn_if_buffers_exceed_memory(buffers: Sequence[EpisodeBuffer], fraction: float = 0.5) -> None:
+    """Warn when the rings, once full, would take more than ``fraction`` of this machine's RAM.
+
+    The rings are allocated at once but their pages are touched only as episodes arrive, so an oversized
+    ``buffer_size`` does not fail at the start: the run is killed for memory hours later (SMAX's 10m_vs_11m
+    takes 1.4 MB per episode, 6.9 GB for the default 5000).
+    """
+    ram = physical_memory_bytes()
+    total = sum(buffer.nbytes for buffer in buffers)
+    if not buffers or ram is None or total <= fraction * ram:
+        return
+    largest = max(buffers, key=lambda buffer: buffer.nbytes)
+    warnings.warn(
+        f"the episode buffers of {len(buffers)} task(s) take {_size(total)} once full, more than "
+        f"{fraction:.0%} of this machine's {_size(ram)} (buffer_size={largest.buffer_size} episodes per task; "
+        f"{largest.task_id!r}: {largest.bytes_per_episode / 2**20:.2f} MiB per episode). Memory fills as episodes "
+        "arrive, so the run may be killed for memory long after it starts: pass a smaller buffer_size, or "
+        "obs_dtype='float16' to halve the observations",
+        stacklevel=3,
+    )

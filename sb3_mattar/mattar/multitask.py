@@ -25,7 +25,7 @@ from sb3_mattar.common.team_env import TaskContractError
 from sb3_mattar.common.utils import with_torch_threads
 from sb3_mattar.common.validation import NonFiniteError, check_finite_loss, check_int
 from sb3_mattar.mattar.base import TeamAlgorithm
-from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches
+from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches, warn_if_buffers_exceed_memory
 from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buffers, save_checkpoint
 from sb3_mattar.mattar.hyperparameters import validate_learner
 from sb3_mattar.mattar.losses import team_td_loss
@@ -223,6 +223,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
             runners[task_id] = TaskRunner(info, vec_env, buffer, self._stats_window_size)
             runners[task_id].source = task
         self._runners = runners
+        warn_if_buffers_exceed_memory([runner.buffer for runner in runners.values()])
         first = next(iter(runners.values()))
         self.env = first.vec_env
         self.n_envs = first.vec_env.num_envs
