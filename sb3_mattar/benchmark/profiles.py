@@ -136,6 +136,8 @@ class Profile:
     :param max_sources: keep only the first ``max_sources`` default source tasks (None: all).
     :param max_unseen: keep only the first ``max_unseen`` default unseen tasks (None: all).
     :param model_kwargs: MATTAR constructor overrides (e.g. a shorter phase 1 for cheap profiles).
+    :param family_kwargs: family name -> MATTAR constructor overrides for that family only, applied on
+        top of ``model_kwargs`` (e.g. what a family's larger episodes need to fit this machine's RAM).
     :param exploration_fraction: when set and ``model_kwargs`` gives no ``exploration_steps``, epsilon
         anneals over this fraction of each source task's share of ``timesteps`` (MATTAR anneals per
         task): ``exploration_steps = round(fraction * timesteps / n_sources)``. A fixed step count
@@ -155,6 +157,7 @@ class Profile:
     max_sources: int | None = None
     max_unseen: int | None = None
     model_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    family_kwargs: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
     exploration_fraction: float | None = None
     note: str = ""
 
@@ -231,6 +234,10 @@ PROFILES: dict[str, Profile] = {
             # ~4 h per run here, a quarter fits 90 min, and per wall-clock second it learnt more
             # (docs/results.md, "Learning the sources"); the library default stays the authors' 1
             model_kwargs={"gradient_steps": 0.25},
+            # SMAX episodes are large (1.4 MB per 10m_vs_11m episode as float32): the authors' 5000 episodes
+            # per source would hold ~15 GB on the marine sources; float16 storage halves it, so two runs fit
+            # 24 GB (observations and states are unit features, see benchmarks/smax_float16.py)
+            family_kwargs={"smax-marines": {"obs_dtype": "float16"}, "smax-sz": {"obs_dtype": "float16"}},
             # a tenth of each task's share: 50k on four sources, the authors' (and the library's) default
             exploration_fraction=0.1,
             note=(

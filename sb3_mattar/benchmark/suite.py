@@ -64,7 +64,7 @@ def resolve_config(
     :param curve_every: env steps between learning-curve points.
     :param finetune_steps: steps of each fine-tuning / from-scratch run.
     :param methods: table rows (method keys or the paper's labels).
-    :param model_kwargs: MATTAR constructor options, on top of the profile's.
+    :param model_kwargs: MATTAR constructor options, on top of the profile's (and its ones for ``family``).
     :param command: the command line, recorded in the outputs.
     :param stop_when_solved: end a run's training once every source reaches this success rate in two
         learning-curve points in a row (None: the full ``timesteps``).
@@ -87,7 +87,7 @@ def resolve_config(
         "curve_episodes": prof.curve_episodes,
         "finetune_steps": prof.finetune_steps if finetune_steps is None else finetune_steps,
         "methods": methods,
-        "model_kwargs": {**prof.model_kwargs, **(model_kwargs or {})},
+        "model_kwargs": {**prof.model_kwargs, **prof.family_kwargs.get(fam.name, {}), **(model_kwargs or {})},
         "command": command or shlex.join(["python", "-m", "sb3_mattar.benchmark", *sys.argv[1:]]),
     }
     if stop_when_solved is not None:
