@@ -239,12 +239,30 @@ def compare_with(args: argparse.Namespace, argv: list[str]) -> None:
 
 
 # -- plot --------------------------------------------------------------------------------------------
+def _tag(name: str, family: str, method: str) -> str:
+    """The ``--tag`` of a run from its name ``<family>-<method>-<tag>-seed<k>``."""
+    return name.removeprefix(f"{family}-{method}-").rsplit("-seed", 1)[0]
+
+
+def _seed_mean(members: list[dict], task: str, key: str, scale: float) -> tuple[list[float], list[float]]:
+    """Mean over seeds of each run's success as a step function of ``key`` (steps or seconds).
+
+    The grid is every x at which some run was evaluated; a run counts with its latest evaluation at or
+    before x, and keeps its last one after it ended (solved, stopped, or at the cap).
+    """
+    grid = sorted({p[key] for m in members for p in m["curve"]})
+    y = []
+    for x in grid:
+        latest = [[p for p in m["curve"] if p[key] <= x] for m in members]
+        y.append(sum(pts[-1]["success"][task] if pts else 0.0 for pts in latest) / len(members))
+    return [x / scale for x in grid], y
+
+
 def plot(args: argparse.Namespace) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     runs = []
     for file in sorted(os.listdir(args.out)):
@@ -255,7 +273,11 @@ def plot(args: argparse.Namespace) -> str:
         raise SystemExit(f"no {args.family} runs in {args.out}")
     groups: dict[str, list[dict]] = {}
     for r in runs:
-        groups.setdefault(f"{r['spec']['method']} ({r['name'].split('-')[2]})", []).append(r)
+        tag = _tag(r["name"], args.family, r["spec"]["method"])
+        if not args.tags or tag in args.tags:
+            groups.setdefault(f"{r['spec']['method']} ({tag})", []).append(r)
+    if not groups:
+        raise SystemExit(f"no {args.family} runs tagged {args.tags} in {args.out}")
     tasks = list(PAPER[args.family])
     colors = dict(zip(tasks, plt.get_cmap("tab10").colors, strict=False))
     styles = ["-", "--", ":", "-."]
@@ -263,10 +285,7 @@ def plot(args: argparse.Namespace) -> str:
     for style, (label, members) in zip(styles * 4, groups.items(), strict=False):
         for task in tasks:
             for ax, key, scale in ((axes[0], "steps", 1e6), (axes[1], "wall_s", 60.0)):
-                # mean over seeds on the shortest common curve
-                n = min(len(m["curve"]) for m in members)
-                x = np.mean([[p[key] / scale for p in m["curve"][:n]] for m in members], axis=0)
-                y = np.mean([[p["success"][task] for p in m["curve"][:n]] for m in members], axis=0)
+                x, y = _seed_mean(members, task, key, scale)
                 ax.plot(x, y, style, color=colors[task], label=f"{task} agents, {label}, {len(members)} seed(s)")
     for task in tasks:
         for ax in axes:
@@ -280,7 +299,7 @@ def plot(args: argparse.Namespace) -> str:
     axes[1].legend(fontsize=7, loc="lower right")
     fig.suptitle(
         f"{args.family.capitalize()} sources 2/4/7/9: success against steps and wall-clock "
-        "(thin lines: the paper's MATTAR at 2M steps)"
+        "(thin lines: the paper's MATTAR at 2M steps; a run that ended early keeps its last value)"
     )
     fig.tight_layout()
     path = os.path.join(args.out, f"{args.family}.png")
@@ -319,6 +338,7 @@ def main(argv: list[str] | None = None) -> None:
     p = sub.add_parser("plot", help="one PNG per family from every run's JSON")
     p.add_argument("--family", choices=sorted(FAMILIES), default="spread")
     p.add_argument("--out", default=RESULTS)
+    p.add_argument("--tags", nargs="+", default=None, help="plot only the runs with these tags (default: all)")
     args = parser.parse_args(argv)
     if args.command == "plot":
         plot(args)

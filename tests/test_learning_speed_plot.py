@@ -1,0 +1,37 @@
+"""The learning-speed figure's seed mean: runs that ended early keep their last value, x never goes back."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _module():
+    path = os.path.join(HERE, os.pardir, "benchmarks", "learning_speed.py")
+    spec = importlib.util.spec_from_file_location("learning_speed", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(points):
+    return {"curve": [{"steps": s, "wall_s": w, "success": {"2": y}} for s, w, y in points]}
+
+
+def test_seed_mean_carries_a_finished_run_and_sorts_the_wall_clock():
+    ls = _module()
+    solved_early = _run([(0, 0.0, 0.0), (100, 50.0, 1.0)])  # stopped when solved, at a fast moment
+    longer = _run([(0, 0.0, 0.0), (100, 80.0, 0.5), (200, 120.0, 0.9)])
+    x, y = ls._seed_mean([solved_early, longer], "2", "steps", 1.0)
+    assert x == [0, 100, 200] and y == [0.0, 0.75, 0.95]
+    x, y = ls._seed_mean([solved_early, longer], "2", "wall_s", 60.0)
+    assert x == sorted(x) and x[-1] == 2.0
+    assert y == [0.0, 0.5, 0.75, 0.95]
+
+
+def test_a_runs_tag_is_everything_between_method_and_seed():
+    ls = _module()
+    assert ls._tag("spread-mattar-ba128-h4-g095-lr1e3-gs1-seed0", "spread", "mattar") == "ba128-h4-g095-lr1e3-gs1"
+    assert ls._tag("gather-no_task_rep-gs025-seed1", "gather", "no_task_rep") == "gs025"
