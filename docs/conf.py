@@ -22,7 +22,7 @@ extensions = [
 ]
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 master_doc = "index"
-exclude_patterns = ["_build", "case_study/seeds", "results/*/report.md"]
+exclude_patterns = ["_build", "case_study/seeds", "results/*/report.md", "results/*/finetune_report.md"]
 myst_heading_anchors = 3
 
 autodoc_member_order = "bysource"
