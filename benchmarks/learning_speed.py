@@ -8,6 +8,7 @@ checkpoint (model, optimizer, target networks, every task's buffer, counters, th
     python benchmarks/learning_speed.py run --family spread --method mattar --seed 0
     python benchmarks/learning_speed.py run --family gather --method no_task_rep --seed 1 --steps 2000000
     python benchmarks/learning_speed.py run --family spread --set gradient_steps=0.25 --tag rr025
+    python benchmarks/learning_speed.py run --family spread --sizes 2 4 --tag small   # a diagnostic: two sources
     python benchmarks/learning_speed.py run --family spread --compare-with 3db2e73   # the same run on that commit
     python benchmarks/learning_speed.py plot --family spread       # one PNG, both x-axes, every run found
 
@@ -99,7 +100,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     import torch as th
 
     th.set_num_threads(args.threads)
-    sources = FAMILIES[args.family]
+    sources = _sources(args)
     name = run_name(args)
     folder = os.path.join(args.runs, name)
     model, state = _start_or_resume(args, sources, folder, name)
@@ -144,10 +145,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
+def _sources(args: argparse.Namespace) -> list[str]:
+    """The family's four sources, or the team sizes of ``--sizes`` (a diagnostic, e.g. without the large teams)."""
+    if not args.sizes:
+        return FAMILIES[args.family]
+    return [f"mattar/{args.family.capitalize()}-{n}-v0" for n in args.sizes]
+
+
 def _run_spec(args: argparse.Namespace) -> dict[str, Any]:
     overrides = {k: _parse_value(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     keys = ("family", "method", "seed", "steps", "eval_every", "eval_episodes", "max_wall_s", "threads")
-    return {**{k: getattr(args, k) for k in keys[:-1]}, "overrides": overrides, "threads": args.threads}
+    spec = {**{k: getattr(args, k) for k in keys[:-1]}, "overrides": overrides, "threads": args.threads}
+    if args.sizes:  # absent otherwise, so that checkpoints written before the option still resume
+        spec["sizes"] = list(args.sizes)
+    return spec
 
 
 def _start_or_resume(args: argparse.Namespace, sources: list[str], folder: str, name: str) -> tuple[Any, dict[str, Any]]:
@@ -283,14 +294,14 @@ def plot(args: argparse.Namespace) -> str:
     styles = ["-", "--", ":", "-."]
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), sharey=True)
     for style, (label, members) in zip(styles * 4, groups.items(), strict=False):
-        for task in tasks:
+        for task in [t for t in tasks if all(t in m["curve"][0]["success"] for m in members)]:
             for ax, key, scale in ((axes[0], "steps", 1e6), (axes[1], "wall_s", 60.0)):
                 x, y = _seed_mean(members, task, key, scale)
                 ax.plot(x, y, style, color=colors[task], label=f"{task} agents, {label}, {len(members)} seed(s)")
     for task in tasks:
         for ax in axes:
             ax.axhline(PAPER[args.family][task], color=colors[task], lw=0.6, alpha=0.5)
-    axes[0].set_xlabel("env steps (millions, all four sources together)")
+    axes[0].set_xlabel("env steps (millions, all sources together)")
     axes[1].set_xlabel("training wall-clock (minutes, evaluations excluded)")
     axes[0].set_ylabel("greedy evaluation success rate")
     for ax in axes:
@@ -298,7 +309,7 @@ def plot(args: argparse.Namespace) -> str:
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=7, loc="lower right")
     fig.suptitle(
-        f"{args.family.capitalize()} sources 2/4/7/9: success against steps and wall-clock "
+        f"{args.family.capitalize()} sources: success against steps and wall-clock "
         "(thin lines: the paper's MATTAR at 2M steps; a run that ended early keeps its last value)"
     )
     fig.tight_layout()
@@ -316,6 +327,7 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--family", choices=sorted(FAMILIES), default="spread")
     r.add_argument("--method", choices=sorted(METHODS), default="mattar")
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--sizes", type=int, nargs="+", default=None, help="team sizes to train on (default: 2 4 7 9)")
     r.add_argument("--steps", type=int, default=2_000_000, help="env steps over all sources (default: %(default)s)")
     r.add_argument("--max-wall-s", type=float, default=90 * 60, help="training wall-clock cap (default: %(default)s)")
     r.add_argument(
