@@ -69,10 +69,11 @@ def main() -> None:
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     kwargs = _overrides(args.set)
+    # the commit whose code runs: read now, not after a run of an hour in which HEAD may move
+    commit = subprocess.run(["git", "-C", HERE, "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     model = MATTAR("PINPolicy", [args.task], seed=args.seed, use_task_rep=False, n_threads=1, **kwargs)
     curve = _Curve(args.task, args.every, args.episodes)
     model.learn(args.steps, callback=curve)
-    commit = subprocess.run(["git", "-C", HERE, "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     name = f"{args.task.split('/')[-1]}-{args.tag}-seed{args.seed}.json"
     out = args.out or os.path.join(HERE, "results", "single_task", name)
     os.makedirs(os.path.dirname(out), exist_ok=True)
