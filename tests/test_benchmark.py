@@ -85,7 +85,11 @@ def fake_finetune_run(spec: RunSpec, folder: str) -> dict:
         # stage 2 must receive the z that stage 1's fine-tuning run of the same seed inferred
         assert spec.model_kwargs["task_z"] == [float(spec.seed)] * 4
     rep = TaskRepresentation(target, {s: 1 / len(spec.sources) for s in spec.sources}, np.full(4, spec.seed)).to_dict()
-    curve = {"steps": [100, 200], "success": {target: rng.uniform(size=2).tolist()}}
+    curve = {
+        "steps": [100, 200],
+        "success": {target: rng.uniform(size=2).tolist()},
+        "return": {target: rng.uniform(size=2).tolist()},
+    }
     zero_shot = None if spec.method == "scratch_no_rep" else _fake_metrics(rng)
     return {
         "curve": curve,
@@ -329,7 +333,14 @@ def test_finetune_two_stages(tmp_path):
     with open(os.path.join(out, "finetune_report.md")) as f:
         lines = [line for line in f.read().splitlines() if line.startswith("| ") and "±" in line]
     assert len(lines) == 3
+    # success and mean return, zero-shot and final; "from scratch w/o repr." has no zero-shot figure
+    assert [line.count("±") for line in lines] == [4, 2, 4]
+    for key, runs in (("finetune", 2), ("scratch_rep", 2)):
+        returns = [r["figures"]["final"]["mean_return"] for r in data["runs"] if r["spec"]["method"] == key]
+        assert len(returns) == runs and data["summary"][key]["final_return"]["mean"] == pytest.approx(np.mean(returns))
     assert os.path.getsize(os.path.join(out, "finetune_3.png")) > 1000
+    assert os.path.getsize(os.path.join(out, "finetune_3_return.png")) > 1000
+    assert data["plots"] == ["finetune_3.png", "finetune_3_return.png"]
     assert len(data["runs"]) == 6
 
 
@@ -385,6 +396,8 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
         # each point is a success rate over curve_episodes episodes: k / curve_episodes
         n = config["curve_episodes"]
         assert all(0.0 <= x <= 1.0 and (x * n) == round(x * n) for x in curve["success"][config["unseen"][0]])
+        # a mean return at every point (Spread: the success reward, so return = success rate here)
+        assert curve["return"][config["unseen"][0]] == pytest.approx(curve["success"][config["unseen"][0]])
     assert os.path.getsize(os.path.join(ft_out, "finetune_3.png")) > 1000
 
 
@@ -441,3 +454,22 @@ def test_git_commit_is_the_one_the_process_started_with(monkeypatch):
     assert spec_module.git_commit() == first
     if first is not None:
         assert re.fullmatch(r"[0-9a-f]{40}(-dirty)?", first)
+
+
+def test_curve_resumed_from_a_file_without_returns_plots_what_it_has(tmp_path):
+    """Checkpoints written before returns were kept resume with None for the old points."""
+    from sb3_mattar.benchmark.plots import aligned_curves, plot_curves
+    from sb3_mattar.benchmark.runs import LearningCurveCallback
+
+    task = "mattar/Spread-2-v0"
+    curve = LearningCurveCallback([task], every=100, n_episodes=2, seed=0)
+    curve.load_state({"steps": [0, 100], "success": {task: [0.0, 0.5]}, "eval_time_s": 1.0, "next": 200})
+    assert curve.to_dict()["return"] == {task: [None, None]}
+    # a point recorded after the resume carries its return; the plot keeps only points with one
+    curve.steps.append(200)
+    curve.success[task].append(1.0)
+    curve.returns[task].append(0.75)
+    steps, values = aligned_curves([curve.to_dict()], task, metric="return")
+    assert steps.tolist() == [200.0] and values.tolist() == [[0.75]]
+    assert aligned_curves([{"steps": [0], "success": {task: [0.0]}}], task, metric="return") is None
+    assert plot_curves({"a": [curve.to_dict()]}, task, str(tmp_path / "r.png"), metric="return") is not None

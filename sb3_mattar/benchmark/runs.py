@@ -49,7 +49,7 @@ def evaluate_task(model: Any, task: str, n_episodes: int, seed: int, z: np.ndarr
 
 
 class LearningCurveCallback(BaseCallback):
-    """Every ``every`` env steps, evaluate the model greedily on each task and keep the success rates.
+    """Every ``every`` env steps, evaluate the model greedily on each task; keep success rates and returns.
 
     :param tasks: gymnasium ids of the tasks to evaluate.
     :param every: env steps between two points (0: no curve).
@@ -65,6 +65,9 @@ class LearningCurveCallback(BaseCallback):
         self.stop_level = stop_level
         self.steps: list[int] = []
         self.success: dict[str, list[float]] = {task: [] for task in self.tasks}
+        # Mean returns beside the success rates: where nothing is won yet (SMAX at small budgets) the
+        # return is the only figure that moves. None for points of a curve resumed from an older file.
+        self.returns: dict[str, list[float | None]] = {task: [] for task in self.tasks}
         self.eval_time_s = 0.0
         self._next = every
 
@@ -72,7 +75,9 @@ class LearningCurveCallback(BaseCallback):
         start = time.perf_counter()
         self.steps.append(int(self.num_timesteps))
         for task in self.tasks:
-            self.success[task].append(evaluate_task(self.model, task, self.n_episodes, self.seed)["success_rate"])
+            metrics = evaluate_task(self.model, task, self.n_episodes, self.seed)
+            self.success[task].append(metrics["success_rate"])
+            self.returns[task].append(metrics["mean_return"])
         self.eval_time_s += time.perf_counter() - start
 
     def _on_training_start(self) -> None:
@@ -101,7 +106,11 @@ class LearningCurveCallback(BaseCallback):
             self._record()
 
     def to_dict(self) -> dict[str, Any]:
-        return {"steps": list(self.steps), "success": {t: list(v) for t, v in self.success.items()}}
+        return {
+            "steps": list(self.steps),
+            "success": {t: list(v) for t, v in self.success.items()},
+            "return": {t: list(v) for t, v in self.returns.items()},
+        }
 
     def state_dict(self) -> dict[str, Any]:
         """The curve so far and the callback's counters (for a training checkpoint)."""
@@ -111,6 +120,9 @@ class LearningCurveCallback(BaseCallback):
         """Continue the curve of :meth:`state_dict` (a resumed run)."""
         self.steps = list(state["steps"])
         self.success = {task: list(state["success"][task]) for task in self.tasks}
+        # checkpoints written before returns were kept have none: those points stay None
+        old = state.get("return", {})
+        self.returns = {task: list(old.get(task, [None] * len(self.steps))) for task in self.tasks}
         self.eval_time_s, self._next = float(state["eval_time_s"]), int(state["next"])
 
 

@@ -244,15 +244,41 @@ def finetune_specs(config: dict[str, Any], z_by_seed: dict[int, list[float]] | N
     ]
 
 
+def _finetune_table(by_variant: dict[str, list[dict[str, Any]]]) -> tuple[list[str], dict[str, Any]]:
+    """The report's table (success and mean return, zero-shot and final) and its summary."""
+    lines = [
+        "| | zero-shot success | final success | zero-shot return | final return |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    summary = {}
+    for key, label in FINETUNE_VARIANTS.items():
+        runs = by_variant.get(key, [])
+        if not runs:
+            continue
+        zero_shots = [r["figures"]["zero_shot"] for r in runs if r["figures"]["zero_shot"]]
+        finals = [r["figures"]["final"] for r in runs]
+        row = {
+            "zero_shot": mean_std([z["success_rate"] for z in zero_shots]),
+            "final": mean_std([f["success_rate"] for f in finals]),
+            "zero_shot_return": mean_std([z["mean_return"] for z in zero_shots]),
+            "final_return": mean_std([f["mean_return"] for f in finals]),
+        }
+        summary[key] = {"label": label, **row}
+        cells = ["n/a" if v["mean"] is None else f"{v['mean']:.2f} ± {v['std']:.2f}" for v in row.values()]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines, summary
+
+
 def write_finetune_report(
     out_dir: str, results: Sequence[dict[str, Any]], config: dict[str, Any], wall_time_s: float | None
 ) -> dict[str, Any]:
-    """Write ``finetune_report.md``, ``finetune_<task>.png`` and ``finetune_results.json``."""
+    """Write ``finetune_report.md``, ``finetune_<task>.png`` (success), ``finetune_<task>_return.png``
+    and ``finetune_results.json``."""
     target = config["unseen"][0]
     by_variant: dict[str, list[dict[str, Any]]] = {}
     for result in results:
         by_variant.setdefault(result["spec"]["method"], []).append(result)
-    summary = {}
+    table, summary = _finetune_table(by_variant)
     lines = [
         f"# Fine-tuning on {target} (paper Section 4.2, Figure 4)",
         "",
@@ -265,31 +291,20 @@ def write_finetune_report(
         "Paper: fine-tuning the transferred policy learns faster and ends higher than learning from scratch"
         " (with or without z).",
         "",
-        "| | zero-shot success | final success |",
-        "| --- | --- | --- |",
+        *table,
     ]
-    for key, label in FINETUNE_VARIANTS.items():
-        runs = by_variant.get(key, [])
-        if not runs:
-            continue
-        zero = mean_std([r["figures"]["zero_shot"]["success_rate"] for r in runs if r["figures"]["zero_shot"]])
-        final = mean_std([r["figures"]["final"]["success_rate"] for r in runs])
-        summary[key] = {"label": label, "zero_shot": zero, "final": final}
-        zero_text = "n/a" if zero["mean"] is None else f"{zero['mean']:.2f} ± {zero['std']:.2f}"
-        lines.append(f"| {label} | {zero_text} | {final['mean']:.2f} ± {final['std']:.2f} |")
     with open(os.path.join(out_dir, "finetune_report.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     curves = {FINETUNE_VARIANTS[k]: [r["figures"]["curve"] for r in v] for k, v in by_variant.items()}
-    path = plot_curves(
-        curves,
-        target,
-        os.path.join(out_dir, f"finetune_{task_label(target)}.png"),
-        title=f"fine-tuning on {target.split('/')[-1]}",
-    )
+    name, title = f"finetune_{task_label(target)}", f"fine-tuning on {target.split('/')[-1]}"
+    paths = [
+        plot_curves(curves, target, os.path.join(out_dir, f"{name}.png"), title=title),
+        plot_curves(curves, target, os.path.join(out_dir, f"{name}_return.png"), title=title, metric="return"),
+    ]
     data = {
         **_header(config, wall_time_s),
         "summary": summary,
-        "plots": [os.path.basename(path)] if path else [],
+        "plots": [os.path.basename(p) for p in paths if p],
         "runs": list(results),
     }
     write_json(os.path.join(out_dir, "finetune_results.json"), data)
