@@ -307,7 +307,7 @@ def test_agent_id_bits_tell_agents_with_one_observation_apart():
     assert net.agent_ids(3, th.float32).tolist() == [[0, 0], [1, 0], [0, 1]]
     q_id, _ = net(same, env.layout, z)
     assert not th.allclose(q_id[:, :, 0], q_id[:, :, 1]) and not th.allclose(q_id[:, :, 1], q_id[:, :, 2])
-    with pytest.raises(ValueError, match="do not fit agent_id_bits=1"):
+    with pytest.raises(ValueError, match=r"do not fit agent_id_bits=1 .*policy_kwargs=dict\(agent_id_bits=2\)"):
         make_policy(env, agent_id_bits=1).agent_net(same, env.layout, z)
 
 

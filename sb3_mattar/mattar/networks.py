@@ -258,8 +258,10 @@ class AgentNetwork(nn.Module):
     def agent_ids(self, n_agents: int, dtype: th.dtype) -> th.Tensor:
         """``[n_agents, agent_id_bits]``: agent i's index in binary, lowest bit first."""
         if n_agents > 2**self.agent_id_bits:
+            bits = max(1, (n_agents - 1).bit_length())
             raise ValueError(
-                f"{n_agents} agents do not fit agent_id_bits={self.agent_id_bits} (at most {2**self.agent_id_bits})"
+                f"{n_agents} agents do not fit agent_id_bits={self.agent_id_bits} (at most {2**self.agent_id_bits}): "
+                f"build the model with policy_kwargs=dict(agent_id_bits={bits}), or 0 for no agent index"
             )
         index = th.arange(n_agents, device=self.gru.weight_hh_l0.device)
         bits = th.arange(self.agent_id_bits, device=index.device)
