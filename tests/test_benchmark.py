@@ -366,6 +366,9 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
         assert throughput["collect"]["env_steps_per_s"] > 0 and throughput["train_env_steps_per_s"] > 0
         curve = result["figures"]["curve"]
         assert curve["steps"] and curve["steps"][-1] >= config["timesteps"]
+        # the network each run trained, so a report can tell when a grid mixes networks
+        assert result["figures"]["network"]["policy"] == "PINPolicy"
+        assert result["figures"]["network"]["last_action"] is True
         if result["spec"]["method"] == "mattar":
             mu = result["figures"]["task_reps"][config["unseen"][0]]["weights"]
             assert set(mu) == set(config["sources"]) and sum(mu.values()) == pytest.approx(1.0, abs=1e-4)
@@ -473,3 +476,18 @@ def test_curve_resumed_from_a_file_without_returns_plots_what_it_has(tmp_path):
     assert steps.tolist() == [200.0] and values.tolist() == [[0.75]]
     assert aligned_curves([{"steps": [0], "success": {task: [0.0]}}], task, metric="return") is None
     assert plot_curves({"a": [curve.to_dict()]}, task, str(tmp_path / "r.png"), metric="return") is not None
+
+
+def test_a_report_warns_when_its_runs_trained_different_networks():
+    from sb3_mattar.benchmark.suite import network_warning
+
+    def result(method: str, seed: int, **network) -> dict:
+        return {"spec": {"method": method, "seed": seed}, "figures": {"network": network or None}}
+
+    same = [result("mattar", 0, agent_id_bits=0), result("no_task_rep", 0, agent_id_bits=0), result("mattar", 1)]
+    assert network_warning(same) == ""
+    mixed = [*same, result("no_task_rep", 1, agent_id_bits=4)]
+    text = network_warning(mixed)
+    assert "different networks" in text
+    assert 'mattar seed 0, no_task_rep seed 0: `{"agent_id_bits": 0}`' in text
+    assert 'no_task_rep seed 1: `{"agent_id_bits": 4}`' in text

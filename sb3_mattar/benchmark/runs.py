@@ -157,6 +157,13 @@ def new_model(tasks: Sequence[str], method: Method, spec: RunSpec) -> Any:
     return MATTAR("PINPolicy", list(tasks), seed=spec.seed, verbose=0, **method.kwargs, **spec.model_kwargs)
 
 
+def network_settings(model: Any) -> dict[str, Any] | None:
+    """The network a run trained (PINPolicy's sizes and inputs): a table must not mix networks silently,
+    e.g. runs of one grid made before and after a library default changed."""
+    settings = getattr(model.policy, "net_kwargs", None)
+    return None if settings is None else {"policy": type(model.policy).__name__, **settings}
+
+
 def load_model(path: str) -> Any:
     from sb3_mattar.mattar.mattar import MATTAR
 
@@ -258,6 +265,7 @@ def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
         "task_reps": reps,
         "objectives": objectives,
         "curve": trained["curve"],
+        "network": network_settings(model),
         "timing_s": timing,
         "throughput": trained.get("throughput"),
         "num_timesteps": trained["num_timesteps"],

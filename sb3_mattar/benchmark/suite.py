@@ -143,7 +143,7 @@ def write_transfer_report(
     """
     summary = {k: v for k, v in summarise_transfer(results).items() if k in config["methods"]}
     with open(os.path.join(out_dir, "report.md"), "w") as f:
-        f.write(transfer_report(summary, config))
+        f.write(transfer_report(summary, config) + network_warning(results))
     plots = []
     for task in config["sources"]:
         curves: dict[str, list[dict[str, Any]]] = {}
@@ -167,6 +167,22 @@ def write_transfer_report(
     }
     write_json(os.path.join(out_dir, "results.json"), data)
     return data
+
+
+def network_warning(results: Sequence[dict[str, Any]]) -> str:
+    """A report section when the runs trained different networks (z aside: it is the methods' difference), else ``""``."""
+    by_network: dict[str, list[str]] = {}
+    for result in results:
+        network = dict(result["figures"].get("network") or {})
+        if not network:
+            continue  # a result written before runs recorded their network
+        spec = result["spec"]
+        by_network.setdefault(json.dumps(network, sort_keys=True), []).append(f"{spec['method']} seed {spec['seed']}")
+    if len(by_network) < 2:
+        return ""
+    lines = ["", "## Warning: the runs trained different networks", ""]
+    lines += [f"- {', '.join(runs)}: `{network}`" for network, runs in by_network.items()]
+    return "\n".join(lines) + "\n"
 
 
 def transfer_benchmark(
