@@ -63,8 +63,8 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
     )
     checkpoint = os.path.join(killed, CHECKPOINT_FILE)
     try:
-        monkeypatch.setenv(CHECKPOINT_ENV, "0.001")
-        expected = transfer_run(spec, reference)  # the uninterrupted run, while the child trains
+        # the uninterrupted reference runs after the kill: run beside the child, on a loaded machine the
+        # child could finish before the parent started watching it
         deadline = time.monotonic() + 300
         while not (os.path.exists(checkpoint) and MATTAR.load_checkpoint(checkpoint).num_timesteps >= 1_000):
             assert child.poll() is None, child.stderr.read().decode()
@@ -77,6 +77,9 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
     assert not os.path.exists(os.path.join(killed, TRAINED_FILE)), "killed after training: nothing to resume"
     steps_at_kill = MATTAR.load_checkpoint(checkpoint).num_timesteps
     assert 1_000 <= steps_at_kill < spec.timesteps
+
+    monkeypatch.setenv(CHECKPOINT_ENV, "0.001")
+    expected = transfer_run(spec, reference)  # the uninterrupted run
 
     resumed = transfer_run(spec, killed)
     got, want = _trained(killed), _trained(reference)
