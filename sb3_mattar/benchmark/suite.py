@@ -30,7 +30,7 @@ from sb3_mattar.benchmark.profiles import FINETUNE_VARIANTS, get_family, get_met
 from sb3_mattar.benchmark.runner import RunFn, run_grid
 from sb3_mattar.benchmark.runs import finetune_run, methods_to_train, transfer_run
 from sb3_mattar.benchmark.spec import RunSpec, git_commit, load_finished, package_versions, run_dir, write_json
-from sb3_mattar.benchmark.tables import mean_std, summarise_transfer, transfer_report
+from sb3_mattar.benchmark.tables import format_mean_std, mean_std, summarise_transfer, transfer_report
 
 CONFIG_FILE = "config.json"
 
@@ -280,7 +280,7 @@ def _finetune_table(by_variant: dict[str, list[dict[str, Any]]]) -> tuple[list[s
             "final_return": mean_std([f["mean_return"] for f in finals]),
         }
         summary[key] = {"label": label, **row}
-        cells = ["n/a" if v["mean"] is None else f"{v['mean']:.2f} ± {v['std']:.2f}" for v in row.values()]
+        cells = [format_mean_std(v["mean"], v["std"]) for v in row.values()]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return lines, summary
 

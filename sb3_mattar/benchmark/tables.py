@@ -102,7 +102,7 @@ def objectives_lines(objectives: dict[str, Any], sources: Sequence[str]) -> list
     own = f"MATTAR, with locality (lambda_loc = {objectives['own_lambda_loc']:g})"
     lines = [_row([""] + [task_label(u) for u in unseen]), _row(["---"] * (len(unseen) + 1))]
     for label, key in ((own, "success_rate"), ("MATTAR, the paper's objective (lambda_loc = 0)", "paper_success_rate")):
-        cells = [_fmt(objectives[key][u]["mean"], objectives[key][u]["std"]) for u in unseen]
+        cells = [format_mean_std(objectives[key][u]["mean"], objectives[key][u]["std"]) for u in unseen]
         lines.append(_row([label, *cells]))
     return [
         f"Same trained models, same adaptation samples and evaluation episodes (seeds {objectives['seeds']}); "
@@ -116,7 +116,8 @@ def objectives_lines(objectives: dict[str, Any], sources: Sequence[str]) -> list
     ]
 
 
-def _fmt(mean: float | None, std: float | None, spec: str = ".2f") -> str:
+def format_mean_std(mean: float | None, std: float | None, spec: str = ".2f") -> str:
+    """``"mean ± std"`` of a table cell, or ``n/a`` when there is no value."""
     return MISSING if mean is None else f"{mean:{spec}} ± {std:{spec}}"
 
 
@@ -133,8 +134,8 @@ def transfer_table(summary: dict[str, Any], family: str, sources: Sequence[str],
         for task in tasks:
             ours = entry["success_rate"].get(task, {})
             paper = paper_cell(family, entry["label"], paper_key(task))
-            theirs = _fmt(*paper) if paper else MISSING
-            cells.append(f"{_fmt(ours.get('mean'), ours.get('std'))} / {theirs}")
+            theirs = format_mean_std(*paper) if paper else MISSING
+            cells.append(f"{format_mean_std(ours.get('mean'), ours.get('std'))} / {theirs}")
         lines.append(_row(cells))
     return "\n".join(lines)
 
@@ -187,7 +188,7 @@ def metric_table(summary: dict[str, Any], metric: str, tasks: Sequence[str]) -> 
     """Ours only: one metric (``mean_return`` or ``mean_length``) per method and task."""
     lines = [_row([""] + [task_label(t) for t in tasks]), _row(["---"] * (len(tasks) + 1))]
     for entry in summary.values():
-        cells = [entry["label"]] + [_fmt(entry[metric][t]["mean"], entry[metric][t]["std"]) for t in tasks]
+        cells = [entry["label"]] + [format_mean_std(entry[metric][t]["mean"], entry[metric][t]["std"]) for t in tasks]
         lines.append(_row(cells))
     return "\n".join(lines)
 
@@ -211,7 +212,7 @@ def weights_table(
         cells = [task_label(source)]
         for u in unseen:
             cell = per_unseen[u].get(source, {})
-            text = _fmt(cell.get("mean"), cell.get("std"), spec)
+            text = format_mean_std(cell.get("mean"), cell.get("std"), spec)
             theirs = paper.get(task_label(u), {}).get(task_label(source))
             cells.append(text if theirs is None else f"{text} / {theirs:.2f}")
         lines.append(_row(cells))
