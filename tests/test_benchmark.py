@@ -427,6 +427,9 @@ def test_cli_bad_input_is_a_message(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["transfer", "--sources", "2", "3", "--unseen", "3", "--out", str(tmp_path / "x")])
     assert "both source and unseen" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["transfer", "--max-train-minutes", "0", "--out", str(tmp_path / "x")])
+    assert "--max-train-minutes must be > 0" in capsys.readouterr().err
 
 
 def test_cli_help_shows_defaults_profiles_and_families(capsys):

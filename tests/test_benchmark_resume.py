@@ -139,3 +139,25 @@ def test_stop_when_solved_ends_training_early(tmp_path, monkeypatch):
         RunSpec(**{**SPEC, "stop_when_solved": 0.9, "curve_every": 0})
     # a spec without the option keeps the dict of the runs made before it
     assert "stop_when_solved" not in RunSpec(**SPEC).to_dict()
+
+
+def test_max_train_s_caps_the_policys_training_and_a_resumed_run_keeps_the_cap(tmp_path):
+    """A wall-clock cap ends the training early; time spent before a resume counts against it."""
+    import sb3_mattar.benchmark.runs as runs
+    from sb3_mattar.benchmark.throughput import TrainingClock
+
+    spec = RunSpec(**{**SPEC, "method": "no_task_rep", "unseen": [], "timesteps": 500_000, "max_train_s": 2.0})
+    model, trained = runs.train_on_sources(spec, runs.get_method("no_task_rep"), str(tmp_path))
+    assert trained["stopped_by_time_cap"] and not trained["stopped_when_solved"]
+    assert 0 < model.num_timesteps < spec.timesteps
+    timing = trained["timing_s"]
+    # the cap is checked every env step, so it ends within one step (+ one rollout's updates) of the limit
+    assert 2.0 <= timing["policy_train"] < 30.0 and timing["policy_train"] <= timing["train"]
+    # the curve still ends at the final policy
+    assert trained["curve"]["steps"][-1] == model.num_timesteps
+    # a clock resumed with the time of earlier sessions
+    assert TrainingClock(limit_s=10.0, spent_s=10.0).reached()
+    assert not TrainingClock(limit_s=10.0, spent_s=9.0).reached() and not TrainingClock(spent_s=1e9).reached()
+    with pytest.raises(ValueError, match="max_train_s must be a number of seconds > 0"):
+        RunSpec(**{**SPEC, "max_train_s": 0})
+    assert "max_train_s" not in RunSpec(**SPEC).to_dict()

@@ -156,6 +156,14 @@ def make_parser() -> argparse.ArgumentParser:
         help="end a run's training once every source's success is >= LEVEL at two learning-curve points in a row "
         "(default: train the full --timesteps)",
     )
+    transfer.add_argument(
+        "--max-train-minutes",
+        type=float,
+        metavar="MIN",
+        help="end a run's training on the sources once its policy has trained MIN minutes of wall-clock (phase 1 "
+        "and evaluations left out, resumed sessions added up): a budget at or under --timesteps that fits a session "
+        "(default: no cap)",
+    )
     finetune = sub.add_parser(
         "finetune",
         help="fine-tune the transferred policy vs learning from scratch",
@@ -214,7 +222,12 @@ def _run(args: argparse.Namespace) -> int:
     if cache:
         print(f"JAX compilation cache: {cache} (${JAX_CACHE_ENV} sets it, empty for none)")
     if args.command == "transfer":
-        config = resolve_config(**common, unseen=args.unseen, methods=args.methods, stop_when_solved=args.stop_when_solved)
+        if args.max_train_minutes is not None and not args.max_train_minutes > 0:
+            raise ValueError(f"--max-train-minutes must be > 0, got {args.max_train_minutes}")
+        cap_s = None if args.max_train_minutes is None else 60.0 * args.max_train_minutes
+        config = resolve_config(
+            **common, unseen=args.unseen, methods=args.methods, stop_when_solved=args.stop_when_solved, max_train_s=cap_s
+        )
         transfer_benchmark(args.out, config, **run)
         report_file = os.path.join(args.out, "report.md")
     else:

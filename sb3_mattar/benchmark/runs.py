@@ -18,7 +18,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from sb3_mattar.benchmark.profiles import METHODS, Method, get_method
 from sb3_mattar.benchmark.spec import RunSpec, write_json
-from sb3_mattar.benchmark.throughput import CollectionTimer, collection_summary
+from sb3_mattar.benchmark.throughput import CollectionTimer, TrainingClock, collection_summary
 
 MODEL_FILE = "model.zip"
 TRAINED_FILE = "trained.json"
@@ -310,33 +310,36 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
     else:
         curve.load_state(saved["curve"])
         timer.load_state(saved.get("collection", {}))
+    clock = TrainingClock(curve, spec.max_train_s, saved.get("policy_train_s", 0.0))
     start = time.perf_counter()
 
     def run_state() -> dict[str, Any]:
         elapsed = saved["elapsed_s"] + time.perf_counter() - start
         state = {"spec": spec.to_dict(), "curve": curve.state_dict(), "elapsed_s": elapsed, "resumes": saved["resumes"]}
-        return {**state, "collection": timer.state_dict()}
+        return {**state, "collection": timer.state_dict(), "policy_train_s": clock.seconds()}
 
     checkpoint = MATTARCheckpointCallback(
         path, save_interval_s=checkpoint_interval_s(), save_on_training_end=False, extra=run_state
     )
     remaining = spec.timesteps - model.num_timesteps
-    if remaining > 0 and not curve.solved():
+    if remaining > 0 and not curve.solved() and not clock.reached():
         # the timer after the checkpoint: a checkpoint written at a rollout's start is not collection time
-        callbacks = CallbackList([curve, ProgressFileCallback(folder, spec.timesteps), checkpoint, timer])
+        callbacks = CallbackList([curve, ProgressFileCallback(folder, spec.timesteps), checkpoint, timer, clock])
         model.learn(remaining, callback=callbacks, reset_num_timesteps=model.num_timesteps == 0)
     state = run_state()
     train_s = state["elapsed_s"] - curve.eval_time_s
     trained = {
         "spec": spec.to_dict(),
         "curve": curve.to_dict(),
-        "timing_s": {"train": train_s, "curve_eval": curve.eval_time_s},
+        # train: phase 1 and the policy's training; policy_train: the policy's alone (what max_train_s caps)
+        "timing_s": {"train": train_s, "curve_eval": curve.eval_time_s, "policy_train": clock.seconds()},
         "throughput": collection_summary(model, timer, train_s),
         "num_timesteps": int(model.num_timesteps),
         "n_updates": int(model._n_updates),
         "buffer_episodes": {task: len(model.get_task_buffer(task)) for task in spec.sources},
         "resumes": state["resumes"],
         "stopped_when_solved": curve.solved(),
+        "stopped_by_time_cap": clock.reached(),
     }
     model.save(os.path.join(folder, MODEL_FILE))
     # if adapting or evaluating fails, a rerun starts from the trained model

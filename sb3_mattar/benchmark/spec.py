@@ -39,6 +39,8 @@ class RunSpec:
         instead of training a new one on the sources (None: train one).
     :param stop_when_solved: end the training on the sources early once every source's success
         rate is at least this in two learning-curve points in a row (None: train ``timesteps``).
+    :param max_train_s: end the training on the sources once the policy has trained this many seconds of
+        wall-clock (phase 1 and evaluations left out, resumed sessions added up; None: no cap).
     """
 
     kind: str
@@ -56,6 +58,7 @@ class RunSpec:
     model_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
     init_from: str | None = None
     stop_when_solved: float | None = None
+    max_train_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("transfer", "finetune"):
@@ -73,6 +76,9 @@ class RunSpec:
             raise ValueError(f"RunSpec.stop_when_solved must be a success rate in (0, 1] or None, got {level!r}")
         if level is not None and not self.curve_every:
             raise ValueError("RunSpec.stop_when_solved needs learning-curve points (curve_every > 0)")
+        cap = self.max_train_s
+        if cap is not None and (isinstance(cap, bool) or not isinstance(cap, int | float) or not cap > 0):
+            raise ValueError(f"RunSpec.max_train_s must be a number of seconds > 0 or None, got {cap!r}")
 
     @property
     def name(self) -> str:
@@ -83,8 +89,9 @@ class RunSpec:
         data = dataclasses.asdict(self)
         data["sources"] = list(self.sources)
         data["unseen"] = list(self.unseen)
-        if self.stop_when_solved is None:
-            del data["stop_when_solved"]  # the specs of runs made before the option stay the same
+        for key in ("stop_when_solved", "max_train_s"):
+            if data[key] is None:
+                del data[key]  # the specs of runs made before the option stay the same
         return data
 
     @classmethod

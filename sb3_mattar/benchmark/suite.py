@@ -50,6 +50,7 @@ def resolve_config(
     model_kwargs: dict[str, Any] | None = None,
     command: str | None = None,
     stop_when_solved: float | None = None,
+    max_train_s: float | None = None,
 ) -> dict[str, Any]:
     """The full configuration of a benchmark: the profile's values, overridden by every given argument.
 
@@ -68,6 +69,7 @@ def resolve_config(
     :param command: the command line, recorded in the outputs.
     :param stop_when_solved: end a run's training once every source reaches this success rate in two
         learning-curve points in a row (None: the full ``timesteps``).
+    :param max_train_s: end a run's training once its policy has trained this many seconds (None: no cap).
     """
     fam, prof = get_family(family), get_profile(profile)
     sources = list(sources) if sources else list(fam.sources[: prof.max_sources])
@@ -92,6 +94,8 @@ def resolve_config(
     }
     if stop_when_solved is not None:
         config["stop_when_solved"] = stop_when_solved
+    if max_train_s is not None:
+        config["max_train_s"] = max_train_s
     for key in ("seeds", "timesteps", "adapt_steps", "eval_episodes", "curve_every", "finetune_steps"):
         if not isinstance(config[key], int) or config[key] < 0:
             raise ValueError(f"{key} must be a non-negative int, got {config[key]!r} ({type(config[key]).__name__})")
@@ -121,6 +125,7 @@ def _spec(config: dict[str, Any], kind: str, method: str, seed: int, **extra: An
     values["model_kwargs"] = dict(config["model_kwargs"])
     if kind == "transfer":
         values["stop_when_solved"] = config.get("stop_when_solved")
+        values["max_train_s"] = config.get("max_train_s")
     values.update(extra)
     return RunSpec(kind=kind, family=config["family"], method=method, seed=seed, **values)
 

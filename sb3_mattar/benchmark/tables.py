@@ -321,6 +321,13 @@ def transfer_report(summary: dict[str, Any], config: dict[str, Any]) -> str:
             f"A run's training ended early once every source had a success rate >= {config['stop_when_solved']} "
             "at two learning-curve points in a row (`--stop-when-solved`).",
         ]
+    if config.get("max_train_s") is not None:
+        parts += [
+            "",
+            f"A run's training ended at {config['max_train_s'] / 60:.0f} minutes of policy training if it had not "
+            "ended before (`--max-train-minutes`; phase 1 and evaluations not counted), so its steps depend on the "
+            "machine's load: the training table gives each run's.",
+        ]
     for key, entry in summary.items():
         parts += _representation_sections(key, entry, family, sources)
     return "\n".join(parts) + "\n"

@@ -103,3 +103,44 @@ def collection_summary(model: Any, timer: CollectionTimer, train_s: float | None
         "per_task": {task: _totals({task: record}) for task, record in timer.tasks.items()},
         "train_env_steps_per_s": _rate(model.num_timesteps, train_s) if train_s else None,
     }
+
+
+class TrainingClock(BaseCallback):
+    """Wall-clock of the policy's training (phase 1 and learning-curve evaluations left out), with an optional cap.
+
+    It starts at ``on_training_start``, which SB3 calls after MATTAR's phase 1, so a MATTAR run and a
+    ``w/o task rep.`` run under the same cap train their policies for the same time.
+
+    :param curve: the run's learning-curve callback (anything with an ``eval_time_s`` attribute), or None.
+    :param limit_s: stop ``learn()`` once this many seconds are spent (None: never).
+    :param spent_s: seconds spent before (a resumed run).
+    """
+
+    def __init__(self, curve: Any = None, limit_s: float | None = None, spent_s: float = 0.0) -> None:
+        super().__init__(verbose=0)
+        self.curve, self.limit_s, self.spent_s = curve, limit_s, float(spent_s)
+        self._start: tuple[float, float] | None = None
+
+    def _eval_s(self) -> float:
+        return float(getattr(self.curve, "eval_time_s", 0.0)) if self.curve is not None else 0.0
+
+    def _on_training_start(self) -> None:
+        self._start = (time.perf_counter(), self._eval_s())
+
+    def seconds(self) -> float:
+        """Seconds of policy training so far, resumed sessions included."""
+        if self._start is None:
+            return self.spent_s
+        start, eval_s = self._start
+        return self.spent_s + time.perf_counter() - start - (self._eval_s() - eval_s)
+
+    def reached(self) -> bool:
+        """Whether the cap is spent."""
+        return self.limit_s is not None and self.seconds() >= self.limit_s
+
+    def _on_step(self) -> bool:
+        return not self.reached()
+
+    def _on_training_end(self) -> None:
+        # freeze the clock: later calls (the result, the checkpoint) read the time learn() ended
+        self.spent_s, self._start = self.seconds(), None
