@@ -48,7 +48,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
     Defaults follow pymarl's QMIX: gamma 0.99, batch 32 episodes, buffer 5000 episodes, lr 5e-4
     (Adam, as EPyMARL; pymarl's RMSprop: ``policy_kwargs=dict(optimizer_class=th.optim.RMSprop)``),
     grad-norm clip 10, target update every 200 episodes (over all tasks), epsilon 1.0 -> 0.05 over
-    50k steps, 8 envs per task; agents read their previous action (``policy_kwargs=dict(last_action=False)``: not).
+    50k steps, 8 envs per task; agents read their previous action and a 4-bit index of themselves
+    (``policy_kwargs``: ``last_action``, ``agent_id_bits``).
 
     :param policy: ``"PINPolicy"`` or a policy class.
     :param env: the source task(s): one env id / TeamEnv / PettingZoo ParallelEnv / VecEnv, or a list.

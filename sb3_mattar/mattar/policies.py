@@ -23,7 +23,7 @@ from sb3_mattar.mattar.transitions import sample_masked_actions
 # What MATTAR passes to PINPolicy unless ``policy_kwargs`` say otherwise. The class defaults stay
 # those of the first release, so that its saved models (whose policy_kwargs lack these keys) load
 # with the networks they were trained with.
-PIN_DEFAULTS: dict[str, Any] = {"last_action": True}
+PIN_DEFAULTS: dict[str, Any] = {"last_action": True, "agent_id_bits": 4}
 
 
 def with_pin_defaults(policy: str | type, policy_kwargs: dict[str, Any] | None) -> dict[str, Any] | None:
