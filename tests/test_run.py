@@ -123,6 +123,30 @@ def test_exploration_anneals_per_task_or_over_all_steps(schedule):
         assert eps == pytest.approx([model.exploration_final_eps] * 2)
 
 
+@pytest.mark.parametrize("schedule", ["per_task", "global"])
+def test_target_syncs_count_each_tasks_episodes_or_all(schedule, monkeypatch):
+    """Per task, a sync comes every ``target_update_interval`` episodes of each task (interval x n_tasks
+    over all): each task's value fits as many of its own updates between syncs as it would alone."""
+    tasks = ["mattar/Spread-2-v0", "mattar/Spread-3-v0"]
+    kwargs = {**FAST, "use_task_rep": False, "target_update_interval": 6}
+    model = MATTAR("PINPolicy", tasks, target_update_schedule=schedule, **kwargs)
+    syncs = []
+    original = model.policy.update_target
+
+    def episodes() -> int:
+        return sum(runner.n_episodes for runner in model._runners.values())
+
+    monkeypatch.setattr(model.policy, "update_target", lambda: (syncs.append(episodes()), original()))
+    model.learn(2000)
+    interval = 6 * (len(tasks) if schedule == "per_task" else 1)
+    # a sync comes within one rollout (n_envs episodes) of every multiple of the interval
+    marks = list(range(interval, episodes() + 1, interval))
+    assert len(syncs) >= 3 and len(syncs) in (len(marks), len(marks) + 1), (syncs, marks)
+    assert all(0 <= n - mark < FAST["n_envs"] for n, mark in zip(syncs, marks, strict=False)), (syncs, marks)
+    with pytest.raises(ValueError, match="target_update_schedule must be one of"):
+        MATTAR("PINPolicy", tasks, target_update_schedule="sometimes", **FAST)
+
+
 def test_td_lambda_feeds_the_td_loss():
     kwargs = {**FAST, "use_task_rep": False}
     model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **kwargs)

@@ -29,6 +29,7 @@ if TYPE_CHECKING:
 TASK_REPS = ("learned", "zero")
 UPDATE_SCHEDULES = ("per_task", "summed")
 EXPLORATION_SCHEDULES = ("per_task", "global")
+TARGET_UPDATE_SCHEDULES = ("per_task", "global")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,6 +157,7 @@ def validate_learner(model: MultiTaskValueDecomposition) -> None:
     check_int(model.n_envs, "n_envs", low=1, what="parallel copies of each task")
     check_choice(model.update_schedule, "update_schedule", UPDATE_SCHEDULES)
     check_choice(model.exploration_schedule, "exploration_schedule", EXPLORATION_SCHEDULES)
+    check_choice(model.target_update_schedule, "target_update_schedule", TARGET_UPDATE_SCHEDULES)
     check_number(model.td_lambda, "td_lambda", 0.0, 1.0, what="0: one-step targets, 1: Monte Carlo returns")
     check_choice(model.task_rep, "task_rep", TASK_REPS)
     check_bool(model.use_task_rep, "use_task_rep")

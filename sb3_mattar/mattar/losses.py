@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 import torch as th
 
+from sb3_mattar.common.validation import check_finite_loss
 from sb3_mattar.mattar.networks import MASKED_LOGIT
 
 if TYPE_CHECKING:
@@ -126,3 +127,36 @@ def team_td_loss(
         targets = td_targets(reward, terminated, filled, target_tot, gamma, td_lambda)
     loss = masked_td_loss(q_tot, targets, filled, n_tasks)
     return loss, (q_tot.detach() * filled).sum() / filled.sum()
+
+
+def check_update(
+    optimizer: th.optim.Optimizer,
+    loss: th.Tensor,
+    grad_norm: th.Tensor,
+    group_losses: list[th.Tensor],
+    group_tasks: list[list[str]],
+    update: int,
+) -> None:
+    """Raise if an update's TD loss or gradient norm is NaN / infinite (one scalar sync per update).
+
+    Called before the optimizer step, so a non-finite loss or gradient never reaches the parameters
+    (the gradients are cleared first).
+
+    :param optimizer: the optimizer about to step.
+    :param loss: the update's summed TD loss.
+    :param grad_norm: the gradient norm before clipping.
+    :param group_losses: the loss of each layout group in the update.
+    :param group_tasks: the task ids of each group (named in the error).
+    :param update: the update's number (1-based), named in the error.
+    :raise NonFiniteError: naming the update and the tasks.
+    """
+    if bool(th.isfinite(loss + grad_norm)):
+        return
+    optimizer.zero_grad(set_to_none=True)
+    where = f"at update {update}"
+    if not th.isfinite(loss):
+        pairs = zip(group_losses, group_tasks, strict=True)
+        bad = [task for part, tasks in pairs if not th.isfinite(part) for task in tasks]
+        check_finite_loss(float(loss.detach()), "TD loss", f"{where} (tasks {bad})")
+    every = [task for tasks in group_tasks for task in tasks]
+    check_finite_loss(float(grad_norm.detach()), "gradient norm of the TD loss", f"{where} (tasks {every})")

@@ -23,12 +23,12 @@ from sb3_mattar.common.layout import EntityLayout
 from sb3_mattar.common.tasks import get_layout, task_episode_limit, task_id_of
 from sb3_mattar.common.team_env import TaskContractError
 from sb3_mattar.common.utils import with_torch_threads
-from sb3_mattar.common.validation import NonFiniteError, check_finite_loss, check_int
+from sb3_mattar.common.validation import NonFiniteError, check_int
 from sb3_mattar.mattar.base import TeamAlgorithm
 from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches, warn_if_buffers_exceed_memory
 from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buffers, save_checkpoint
 from sb3_mattar.mattar.hyperparameters import validate_learner
-from sb3_mattar.mattar.losses import team_td_loss
+from sb3_mattar.mattar.losses import check_update, team_td_loss
 from sb3_mattar.mattar.policies import PINPolicy, with_pin_defaults
 from sb3_mattar.mattar.rollout import TaskRunner, collect_rollout, group_by_layout, log_rollouts
 from sb3_mattar.mattar.task_registry import source_representation
@@ -60,7 +60,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         ``min(batch_size, max(1, batch_agents // n))`` episodes. With 128 and batch 32, a 9-agent
         update (14 episodes) costs about what a 4-agent one does instead of 3-5x.
     :param gamma: discount factor.
-    :param target_update_interval: episodes (over all tasks) between hard target network updates.
+    :param target_update_interval: episodes between hard target network updates: of each task with
+        ``target_update_schedule="per_task"`` (a sync every ``interval * n_tasks`` episodes), of all with ``"global"``.
     :param exploration_initial_eps: initial epsilon of epsilon-greedy.
     :param exploration_final_eps: final epsilon.
     :param exploration_steps: env steps of the linear epsilon decay: each task's own steps with
@@ -69,6 +70,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
     :param gradient_steps: gradient steps per collected episode (may be fractional, e.g. 0.25).
     :param update_schedule: ``"per_task"`` or ``"summed"`` (see above).
     :param exploration_schedule: ``"per_task"`` (epsilon anneals over each task's own steps) or ``"global"``.
+    :param target_update_schedule: ``"per_task"`` or ``"global"`` (the authors': over all tasks).
     :param td_lambda: lambda of the TD(lambda) targets (0: pymarl's 1-step double-Q targets). 0.8 spreads a
         sparse success reward back along an episode in one update (docs/results.md, "TD(lambda)").
     :param sources: more source tasks, trained on besides ``env`` (rl-zoo passes ``env`` itself and
@@ -98,6 +100,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         gradient_steps: float = 1.0,
         update_schedule: str = "per_task",
         exploration_schedule: str = "per_task",
+        target_update_schedule: str = "global",
         td_lambda: float = 0.8,
         n_envs: int = 8,
         task_rep: str = "learned",
@@ -147,6 +150,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         self.gradient_steps = gradient_steps
         self.update_schedule = update_schedule
         self.exploration_schedule = exploration_schedule
+        self.target_update_schedule = target_update_schedule
         self.td_lambda = float(td_lambda)
         self._episodes_since_target_update = 0
         self._gradient_step_debt = 0.0
@@ -342,9 +346,11 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
             if n_steps > 0:
                 self._gradient_step_debt -= n_steps
                 self.train(n_steps, task_ids=task_ids)
+        # per task: each task's value fits ``target_update_interval`` of its own updates between syncs
+        interval = self.target_update_interval * (len(self._runners) if self.target_update_schedule == "per_task" else 1)
         self._episodes_since_target_update += n_episodes
-        if self._episodes_since_target_update >= self.target_update_interval:
-            self._episodes_since_target_update %= self.target_update_interval
+        if self._episodes_since_target_update >= interval:
+            self._episodes_since_target_update %= interval
             self.policy.update_target()
 
     def task_batch_size(self, task_id: str) -> int:
@@ -377,8 +383,9 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         group_sizes = [sizes[group[0].info.task_id] for group in groups]
         z_groups = [self._group_z(group, n) for group, n in zip(groups, group_sizes, strict=True)]
         params = self.policy.online_parameters()
+        group_tasks = [[r.info.task_id for r in group] for group in groups]  # named if an update is not finite
         losses, q_taken = [], []
-        for _ in range(gradient_steps):
+        for k in range(gradient_steps):
             loss = th.zeros((), device=self.device)
             group_losses = []
             for group, z, n in zip(groups, z_groups, group_sizes, strict=True):
@@ -391,7 +398,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
             loss.backward()
             grad_norm = th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
             # before the step: a non-finite loss or gradient never reaches the parameters
-            self._check_update(loss, grad_norm, group_losses, groups)
+            check_update(self.policy.optimizer, loss, grad_norm, group_losses, group_tasks, self._n_updates + k + 1)
             self.policy.optimizer.step()
             losses.append(loss.detach())
         self._n_updates += gradient_steps
@@ -399,21 +406,6 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", th.stack(losses).mean().item())
         self.logger.record("train/q_taken_mean", th.stack(q_taken).mean().item())
-
-    def _check_update(
-        self, loss: th.Tensor, grad_norm: th.Tensor, group_losses: list[th.Tensor], groups: list[list[TaskRunner]]
-    ) -> None:
-        """Raise if the TD loss or its gradient is NaN / infinite (one scalar sync per update)."""
-        if bool(th.isfinite(loss + grad_norm)):
-            return
-        self.policy.optimizer.zero_grad(set_to_none=True)
-        where = f"at update {self._n_updates + 1}"
-        if not th.isfinite(loss):
-            pairs = zip(group_losses, groups, strict=True)
-            bad = [r.info.task_id for part, group in pairs if not th.isfinite(part) for r in group]
-            check_finite_loss(float(loss.detach()), "TD loss", f"{where} (tasks {bad})")
-        tasks = [r.info.task_id for group in groups for r in group]
-        check_finite_loss(float(grad_norm.detach()), "gradient norm of the TD loss", f"{where} (tasks {tasks})")
 
     def _group_z(self, group: list[TaskRunner], batch_size: int) -> th.Tensor | None:
         """Per-sample z ``[len(group) * batch_size, m]`` for a batch that stacks the group's tasks in order."""
