@@ -15,6 +15,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 
+def eval_seconds(curve: Any) -> float:
+    """Seconds a learning-curve callback (anything with ``eval_time_s``; None: none) has spent evaluating."""
+    return float(getattr(curve, "eval_time_s", 0.0)) if curve is not None else 0.0
+
+
 class CollectionTimer(BaseCallback):
     """Wall-clock and env steps of every rollout, per training task.
 
@@ -37,7 +42,7 @@ class CollectionTimer(BaseCallback):
         self._start: tuple[float, float, int] | None = None
 
     def _eval_s(self) -> float:
-        return float(getattr(self.curve, "eval_time_s", 0.0)) if self.curve is not None else 0.0
+        return eval_seconds(self.curve)
 
     def _on_rollout_start(self) -> None:
         self._start = (time.perf_counter(), self._eval_s(), int(self.num_timesteps))
@@ -122,7 +127,7 @@ class TrainingClock(BaseCallback):
         self._start: tuple[float, float] | None = None
 
     def _eval_s(self) -> float:
-        return float(getattr(self.curve, "eval_time_s", 0.0)) if self.curve is not None else 0.0
+        return eval_seconds(self.curve)
 
     def _on_training_start(self) -> None:
         self._start = (time.perf_counter(), self._eval_s())
