@@ -30,6 +30,7 @@ TASK_REPS = ("learned", "zero")
 UPDATE_SCHEDULES = ("per_task", "summed")
 EXPLORATION_SCHEDULES = ("per_task", "global")
 TARGET_UPDATE_SCHEDULES = ("per_task", "global")
+OPTIMIZER_STATES = ("shared", "per_task")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,6 +159,13 @@ def validate_learner(model: MultiTaskValueDecomposition) -> None:
     check_choice(model.update_schedule, "update_schedule", UPDATE_SCHEDULES)
     check_choice(model.exploration_schedule, "exploration_schedule", EXPLORATION_SCHEDULES)
     check_choice(model.target_update_schedule, "target_update_schedule", TARGET_UPDATE_SCHEDULES)
+    optimizer_state = getattr(model, "optimizer_state", "shared")  # absent from models saved before it existed
+    check_choice(optimizer_state, "optimizer_state", OPTIMIZER_STATES)
+    if optimizer_state == "per_task" and model.update_schedule != "per_task":
+        raise ValueError(
+            "optimizer_state='per_task' needs update_schedule='per_task' (a summed update mixes every task's "
+            f"gradient, so no task owns its moments), got update_schedule={model.update_schedule!r}"
+        )
     check_number(model.td_lambda, "td_lambda", 0.0, 1.0, what="0: one-step targets, 1: Monte Carlo returns")
     check_choice(model.task_rep, "task_rep", TASK_REPS)
     check_bool(model.use_task_rep, "use_task_rep")

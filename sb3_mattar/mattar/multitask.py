@@ -9,8 +9,6 @@ tasks are visited round-robin, one rollout of ``n_envs`` episodes at a time
 
 from __future__ import annotations
 
-import io
-import pathlib
 from collections.abc import Sequence
 from typing import Any, TypeVar
 
@@ -26,17 +24,18 @@ from sb3_mattar.common.utils import with_torch_threads
 from sb3_mattar.common.validation import NonFiniteError, check_int
 from sb3_mattar.mattar.base import TeamAlgorithm
 from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches, warn_if_buffers_exceed_memory
-from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buffers, save_checkpoint
 from sb3_mattar.mattar.hyperparameters import validate_learner
 from sb3_mattar.mattar.losses import check_update, team_td_loss
+from sb3_mattar.mattar.optimizers import TaskOptimizers
 from sb3_mattar.mattar.policies import PINPolicy, with_pin_defaults
+from sb3_mattar.mattar.resumable import Resumable
 from sb3_mattar.mattar.rollout import TaskRunner, collect_rollout, group_by_layout, log_rollouts
 from sb3_mattar.mattar.task_registry import source_representation
 
 SelfLearner = TypeVar("SelfLearner", bound="MultiTaskValueDecomposition")
 
 
-class MultiTaskValueDecomposition(TeamAlgorithm):
+class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
     """Value decomposition (QMIX with a population-invariant network, :class:`PINPolicy`) on several tasks.
 
     Each source task is conditioned on its fixed representation z (the rows of one orthonormal
@@ -71,6 +70,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
     :param update_schedule: ``"per_task"`` or ``"summed"`` (see above).
     :param exploration_schedule: ``"per_task"`` (epsilon anneals over each task's own steps) or ``"global"``.
     :param target_update_schedule: ``"per_task"`` or ``"global"`` (the authors': over all tasks).
+    :param optimizer_state: ``"shared"`` (one optimizer) or ``"per_task"``: each task's updates keep their own
+        moments (:mod:`~sb3_mattar.mattar.optimizers`; needs ``update_schedule="per_task"``).
     :param td_lambda: lambda of the TD(lambda) targets (0: pymarl's 1-step double-Q targets). 0.8 spreads a
         sparse success reward back along an episode in one update (docs/results.md, "TD(lambda)").
     :param sources: more source tasks, trained on besides ``env`` (rl-zoo passes ``env`` itself and
@@ -101,6 +102,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         update_schedule: str = "per_task",
         exploration_schedule: str = "per_task",
         target_update_schedule: str = "global",
+        optimizer_state: str = "shared",
         td_lambda: float = 0.8,
         n_envs: int = 8,
         task_rep: str = "learned",
@@ -151,6 +153,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         self.update_schedule = update_schedule
         self.exploration_schedule = exploration_schedule
         self.target_update_schedule = target_update_schedule
+        self.optimizer_state = optimizer_state
+        self.task_optimizers: TaskOptimizers | None = None
         self.td_lambda = float(td_lambda)
         self._episodes_since_target_update = 0
         self._gradient_step_debt = 0.0
@@ -188,6 +192,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
             use_task_rep=self.use_task_rep,
             **self.policy_kwargs,
         ).to(self.device)
+        if self.optimizer_state == "per_task":
+            self.task_optimizers = TaskOptimizers(lambda: self.policy.make_optimizer(self.lr_schedule(1)))
 
     def set_random_seed(self, seed: int | None = None) -> None:
         if seed is None:
@@ -373,7 +379,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         if batch_size is not None:
             check_int(batch_size, "batch_size", low=1)
         self.policy.set_training_mode(True)
-        self._update_learning_rate(self.policy.optimizer)
+        optimizer = self._optimizer(task_ids)
+        self._update_learning_rate(optimizer)
         chosen = self._runners.values() if task_ids is None else [self._runner(k) for k in task_ids]
         sizes = {r.info.task_id: batch_size or self.task_batch_size(r.info.task_id) for r in chosen}
         groups = group_by_layout([r for r in chosen if r.buffer.can_sample(sizes[r.info.task_id])])
@@ -394,18 +401,30 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
                 loss = loss + group_loss
                 group_losses.append(group_loss)
                 q_taken.append(q_mean)
-            self.policy.optimizer.zero_grad(set_to_none=True)
+            optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
             # before the step: a non-finite loss or gradient never reaches the parameters
-            check_update(self.policy.optimizer, loss, grad_norm, group_losses, group_tasks, self._n_updates + k + 1)
-            self.policy.optimizer.step()
+            check_update(optimizer, loss, grad_norm, group_losses, group_tasks, self._n_updates + k + 1)
+            optimizer.step()
             losses.append(loss.detach())
         self._n_updates += gradient_steps
         # one sync per train() call, not per update
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", th.stack(losses).mean().item())
         self.logger.record("train/q_taken_mean", th.stack(q_taken).mean().item())
+
+    def _optimizer(self, task_ids: Sequence[str] | None) -> th.optim.Optimizer:
+        """The policy's optimizer, or with ``optimizer_state="per_task"`` the one of the single task updated."""
+        if self.task_optimizers is None:
+            return self.policy.optimizer
+        if task_ids is None or len(task_ids) != 1:
+            raise ValueError(f"optimizer_state='per_task' updates one task at a time, got task_ids={task_ids}")
+        return self.task_optimizers.get(task_ids[0])
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        return state_dicts + (["task_optimizers"] if self.task_optimizers is not None else []), variables
 
     def _group_z(self, group: list[TaskRunner], batch_size: int) -> th.Tensor | None:
         """Per-sample z ``[len(group) * batch_size, m]`` for a batch that stacks the group's tasks in order."""
@@ -433,59 +452,6 @@ class MultiTaskValueDecomposition(TeamAlgorithm):
         self._set_training_tasks(env)
         if self.seed is not None:
             self._seed_task_envs(self.seed)
-
-    # -- buffers and checkpoints (sb3_mattar.mattar.checkpoint holds the formats) -----------------
-    @property
-    def replay_buffer(self) -> dict[str, EpisodeBuffer] | None:
-        """Training task id -> its episode buffer (None without training tasks); SB3's
-        ``CheckpointCallback(save_replay_buffer=True)`` finds it and calls :meth:`save_replay_buffer`."""
-        return {task_id: runner.buffer for task_id, runner in self._runners.items()} or None
-
-    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """Save every training task's finished episodes: one zip of JSON metadata and ``.npy`` arrays (no
-        pickle), written atomically to a path (a temporary file in the same folder, then ``os.replace``)."""
-        save_buffers(self, path)
-
-    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """Load buffers saved by :meth:`save_replay_buffer` into the training tasks with the same ids.
-
-        Nothing is unpickled and the metadata is checked first (layout, episode limit, shapes, dtypes,
-        actions in range, finite values); a task id the model does not train on is skipped with a
-        warning. With a different ``buffer_size`` the most recent episodes that fit are kept.
-
-        :raise CheckpointError: (a ValueError) naming the task and field that does not fit.
-        """
-        load_buffers(self, path)
-
-    def save_checkpoint(self, path: str | pathlib.Path, extra: dict[str, Any] | None = None) -> pathlib.Path:
-        """Save a checkpoint that :meth:`load_checkpoint` resumes exactly: the model (as :meth:`save`), every
-        training task's buffer and running episodes, the counters, episode statistics and random states.
-
-        Written to a temporary name and moved into place atomically. Saved between rollouts (as
-        :class:`~sb3_mattar.mattar.checkpoint.MATTARCheckpointCallback` does), resuming repeats the
-        uninterrupted run step for step on our batched task families; envs that cannot save their
-        state (DummyVecEnv of PettingZoo envs, SMAX) start new episodes.
-
-        :param path: the file (``.zip`` added when it has no suffix).
-        :param extra: JSON-able data of the caller's, given back as ``model.checkpoint_extra`` on loading.
-        :return: the path written.
-        """
-        return save_checkpoint(self, path, extra)
-
-    @classmethod
-    def load_checkpoint(
-        cls: type[SelfLearner], path: str | pathlib.Path, env: Any = None, device: th.device | str = "auto", **kwargs: Any
-    ) -> SelfLearner:
-        """Load a :meth:`save_checkpoint` file ready to go on training: continue a run of ``total`` steps
-        with ``model.learn(total - model.num_timesteps, reset_num_timesteps=False)``.
-
-        :param path: the checkpoint file.
-        :param env: the training tasks, in the checkpoint's order or any order (default: rebuilt from
-            their ids, which works for ``mattar/`` and other registered gymnasium ids).
-        :param device: torch device.
-        :param kwargs: passed on to :meth:`load`.
-        """
-        return load_checkpoint(cls, path, env=env, device=device, **kwargs)
 
 
 def _task_seed(seed: int, k: int) -> int:

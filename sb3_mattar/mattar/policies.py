@@ -103,7 +103,11 @@ class PINPolicy(BasePolicy):
         self.mixer_target = copy.deepcopy(self.mixer)
         for module in (self.agent_net_target, self.mixer_target):
             module.requires_grad_(False)
-        self.optimizer = self.optimizer_class(self.online_parameters(), lr=lr_schedule(1), **self._fast_optimizer_kwargs())
+        self.optimizer = self.make_optimizer(lr_schedule(1))
+
+    def make_optimizer(self, lr: float) -> th.optim.Optimizer:
+        """A new optimizer (``optimizer_class``) over the online networks' parameters."""
+        return self.optimizer_class(self.online_parameters(), lr=lr, **self._fast_optimizer_kwargs())
 
     def _fast_optimizer_kwargs(self) -> dict[str, Any]:
         """The optimizer arguments plus a multi-tensor implementation where torch has one for CPU and GPU.
