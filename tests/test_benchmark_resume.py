@@ -102,9 +102,17 @@ def test_checkpoint_of_another_spec_is_not_resumed(tmp_path, monkeypatch):
     model = MATTAR("PINPolicy", short.sources, seed=0, **short.model_kwargs)
     model.learn(300)
     os.makedirs(folder)
-    model.save_checkpoint(os.path.join(folder, CHECKPOINT_FILE), extra={"spec": {"other": 1}, "resumes": 0})
-    transfer_run(short, folder)
+    other = {**short.to_dict(), "seed": 5}
+    model.save_checkpoint(os.path.join(folder, CHECKPOINT_FILE), extra={"spec": other, "resumes": 0})
+    assert MATTAR.read_checkpoint_extra(os.path.join(folder, CHECKPOINT_FILE))["spec"] == other
+    with pytest.warns(UserWarning, match=r"another run spec \(differs in: seed\).*kept as"):
+        transfer_run(short, folder)
     assert _trained(folder)["resumes"] == 0 and _trained(folder)["num_timesteps"] >= 600
+    # nothing lost: the other run's checkpoint is kept under a new name, whole
+    (kept,) = [name for name in os.listdir(folder) if name.startswith("checkpoint.stale-")]
+    assert MATTAR.load_checkpoint(os.path.join(folder, kept)).num_timesteps == model.num_timesteps
+    with pytest.raises(ValueError, match="without run state"):
+        MATTAR.read_checkpoint_extra(os.path.join(folder, "model.zip"))
 
 
 @pytest.mark.parametrize("text", ["0", "-3", "soon"])

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -350,17 +351,38 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
 
 
 def _resume_training(spec: RunSpec, path: str) -> tuple[Any, dict[str, Any]]:
-    """The model and run state of the training checkpoint at ``path`` when it is this spec's, else ``(None, {})``."""
+    """The model and run state of the training checkpoint at ``path`` when it is this spec's, else ``(None, {})``.
+
+    A checkpoint of another spec (the run's settings changed) is not resumed, and not lost either: it is
+    renamed ``checkpoint.stale-<time>.zip`` beside it, with a warning that names what differs.
+    """
     from sb3_mattar.mattar.mattar import MATTAR
 
     if not os.path.exists(path):
         return None, {}
+    # the spec alone first: loading a checkpoint means reading its buffers, GBs at the paper's budget
+    saved = dict(MATTAR.read_checkpoint_extra(path) or {})
+    if saved.get("spec") != spec.to_dict():
+        _set_aside(path, saved.get("spec"), spec.to_dict())
+        return None, {}
     model = MATTAR.load_checkpoint(path, env=list(spec.sources))
     saved = dict(model.checkpoint_extra or {})
-    if saved.get("spec") != spec.to_dict():
-        return None, {}  # another spec's: trained anew, the checkpoint is overwritten
     saved["resumes"] = int(saved["resumes"]) + 1
     return model, saved
+
+
+def _set_aside(path: str, old: Any, new: dict[str, Any]) -> None:
+    """Rename a checkpoint of another spec so the new run cannot overwrite it; warn with the keys that differ."""
+    stem, ext = os.path.splitext(path)
+    kept = f"{stem}.stale-{time.strftime('%Y%m%d-%H%M%S')}{ext}"
+    os.replace(path, kept)
+    old = old if isinstance(old, dict) else {}
+    differ = sorted(key for key in set(old) | set(new) if old.get(key) != new.get(key))
+    warnings.warn(
+        f"{path} is the checkpoint of another run spec (differs in: {', '.join(differ) or 'everything'}); "
+        f"the run starts anew and the old checkpoint is kept as {kept} (delete it if you do not need it)",
+        stacklevel=3,
+    )
 
 
 def _load_trained(spec: RunSpec, folder: str) -> dict[str, Any] | None:

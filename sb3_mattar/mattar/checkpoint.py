@@ -25,6 +25,7 @@ Files are written to a temporary name in the same folder and moved into place wi
 
 from __future__ import annotations
 
+import json
 import pathlib
 import time
 import warnings
@@ -270,22 +271,39 @@ def save_checkpoint(model: MATTAR, path: str | pathlib.Path, extra: dict[str, An
     return path
 
 
-def read_checkpoint(path: str | pathlib.Path) -> dict[str, Any]:
-    """The run state of a checkpoint file (without the model); raises :class:`CheckpointError` if there is none."""
-    path = with_suffix(path)
+def _open_checkpoint(path: pathlib.Path) -> zipfile.ZipFile:
     try:
         archive = zipfile.ZipFile(path)
     except zipfile.BadZipFile as e:
         raise CheckpointError(f"{path} is not a zip archive: {e}") from e
-    with archive:
-        if f"{_CHECKPOINT_PREFIX}.json" not in archive.namelist():
-            raise CheckpointError(
-                f"{path} is a saved model without run state (saved with model.save, not model.save_checkpoint): "
-                "load it with MATTAR.load"
-            )
+    if f"{_CHECKPOINT_PREFIX}.json" not in archive.namelist():
+        archive.close()
+        raise CheckpointError(
+            f"{path} is a saved model without run state (saved with model.save, not model.save_checkpoint): "
+            "load it with MATTAR.load"
+        )
+    return archive
+
+
+def read_checkpoint(path: str | pathlib.Path) -> dict[str, Any]:
+    """The run state of a checkpoint file (without the model); raises :class:`CheckpointError` if there is none."""
+    path = with_suffix(path)
+    with _open_checkpoint(path) as archive:
         tree = read_tree(archive, _CHECKPOINT_PREFIX)
     _check_format(tree, CHECKPOINT_FORMAT, str(path))
     return tree
+
+
+def read_checkpoint_extra(path: str | pathlib.Path) -> dict[str, Any] | None:
+    """The ``extra`` data of a checkpoint, read from its JSON member alone (no arrays, no model: cheap on a GB file).
+
+    :raise CheckpointError: if ``path`` is not a checkpoint.
+    """
+    path = with_suffix(path)
+    with _open_checkpoint(path) as archive:
+        tree = json.loads(archive.read(f"{_CHECKPOINT_PREFIX}.json"))
+    _check_format(tree, CHECKPOINT_FORMAT, str(path))
+    return tree.get("extra")
 
 
 def load_checkpoint(

@@ -13,7 +13,7 @@ from typing import Any, TypeVar
 import torch as th
 
 from sb3_mattar.mattar.buffers import EpisodeBuffer
-from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, save_buffers, save_checkpoint
+from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, read_checkpoint_extra, save_buffers, save_checkpoint
 
 SelfResumable = TypeVar("SelfResumable", bound="Resumable")
 
@@ -62,6 +62,16 @@ class Resumable:
         :return: the path written.
         """
         return save_checkpoint(self, path, extra)
+
+    @staticmethod
+    def read_checkpoint_extra(path: str | pathlib.Path) -> dict[str, Any] | None:
+        """The ``extra`` that :meth:`save_checkpoint` stored in ``path``, without loading the model or buffers.
+
+        Cheap on a checkpoint of GBs: e.g. to check which run a checkpoint belongs to before resuming it.
+
+        :raise CheckpointError: (a ValueError) if ``path`` is not a checkpoint.
+        """
+        return read_checkpoint_extra(path)
 
     @classmethod
     def load_checkpoint(
