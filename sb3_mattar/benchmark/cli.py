@@ -1,4 +1,4 @@
-"""Command line: ``python -m sb3_mattar.benchmark {transfer,finetune,report} ...``.
+"""Command line: ``python -m sb3_mattar.benchmark {transfer,finetune,report,status} ...``.
 
 Examples::
 
@@ -9,6 +9,7 @@ Examples::
     python -m sb3_mattar.benchmark transfer --family smax-marines --profile tiny --out results/smax_tiny
     python -m sb3_mattar.benchmark finetune --family spread --target 6 --init-from results/spread --out results/spread_ft
     python -m sb3_mattar.benchmark report --out results/spread
+    python -m sb3_mattar.benchmark status --out results/spread
 """
 
 from __future__ import annotations
@@ -177,6 +178,15 @@ def make_parser() -> argparse.ArgumentParser:
     finetune.add_argument("--init-from", help="a transfer benchmark folder whose trained MATTAR models are reused")
     report = sub.add_parser("report", help="rebuild the tables, plots and JSON of an output folder")
     report.add_argument("--out", required=True, help="output folder of a transfer or finetune benchmark")
+    status = sub.add_parser(
+        "status",
+        help="where each run of an output folder stands (finished, training: steps, clock, last save, last curve point)",
+        description="Read an output folder's small files (never a model or a buffer) and print one line per run: "
+        "its state, steps, policy-training clock against the cap, resumes, the age of its last checkpoint and its "
+        "last learning-curve point. Safe while the grid runs.",
+    )
+    status.add_argument("--out", required=True, help="output folder of a transfer or finetune benchmark")
+    status.add_argument("--json", action="store_true", help="print the status as JSON")
     return parser
 
 
@@ -196,6 +206,12 @@ def _run(args: argparse.Namespace) -> int:
     from sb3_mattar.benchmark.runs import CHECKPOINT_ENV
     from sb3_mattar.benchmark.suite import finetune_benchmark, rebuild_report, resolve_config, transfer_benchmark
 
+    if args.command == "status":
+        from sb3_mattar.benchmark.status import format_status, grid_status
+
+        status = grid_status(args.out)
+        print(json.dumps(status, indent=1) if args.json else format_status(status))
+        return 0
     if args.command == "report":
         rebuild_report(args.out)
         print(f"report rebuilt in {args.out}")
