@@ -53,7 +53,7 @@ def test_status_reads_every_state_of_a_run(tmp_path):
 
     rows = {row["name"]: row for row in grid_status(out)["runs"]}
     assert set(rows) == set(by_name)
-    assert rows["mattar_seed0"]["state"] == "finished" and rows["mattar_seed0"]["wall_time_s"] == 12.0
+    assert rows["mattar_seed0"]["state"] == "finished"
     assert rows["mattar_seed1"]["state"] == "adapting"
     assert rows["mattar_seed1"]["steps"] == 900 and rows["mattar_seed1"]["policy_train_s"] == 120.0
     assert rows["mattar_seed1"]["last_point"] == {
@@ -69,7 +69,7 @@ def test_status_reads_every_state_of_a_run(tmp_path):
     text = format_status(grid_status(out))
     assert "1 finished, 1 adapting, 1 training, 1 not started" in text
     assert "| no_task_rep_seed0 | training | 700 / " in text and "| 5 min / 10 min | 2 |" in text
-    assert "| mattar_seed0 | finished in 0 min |" in text and "| adapting | 900 / " in text and "@500: 2 0.75, 3 0.25" in text
+    assert "| mattar_seed0 | finished | - |" in text and "| adapting | 900 / " in text and "@500: 2 0.75, 3 0.25" in text
     assert "checkpoint.stale-20261217-101010.zip is a checkpoint of another spec" in text
 
 

@@ -63,8 +63,7 @@ def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str
 
     :return: ``name``, ``state`` (one of :data:`STATES`) and what the files tell: ``steps`` / ``total``,
         ``policy_train_s`` / ``max_train_s``, ``resumes``, ``checkpoint_age_s``, ``progress_age_s``,
-        ``last_point`` (the last learning-curve point), ``stale`` (checkpoints set aside), and for a
-        finished run ``wall_time_s``.
+        ``last_point`` (the last learning-curve point) and ``stale`` (checkpoints set aside).
     """
     now = time.time() if now is None else now
     row: dict[str, Any] = {"name": spec.name, "state": "not started", "total": spec.timesteps, "max_train_s": spec.max_train_s}
@@ -73,7 +72,7 @@ def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str
     row["stale"] = sorted(name for name in os.listdir(folder) if name.startswith("checkpoint.stale-"))
     result = _read_json(os.path.join(folder, RESULT_FILE))
     if result is not None and result.get("complete") and result.get("spec") == spec.to_dict():
-        row.update(state="finished", wall_time_s=result.get("wall_time_s"))
+        row["state"] = "finished"
     trained = _read_json(os.path.join(folder, TRAINED_FILE))
     if trained is not None and trained.get("spec") == spec.to_dict():
         timing = trained.get("timing_s", {})
@@ -159,8 +158,7 @@ def format_status(status: dict[str, Any]) -> str:
         if r.get("progress_age_s") is not None:
             steps += f" ({_minutes(r['progress_age_s'])} ago)"
         resumes = "-" if r.get("resumes") is None else str(r["resumes"])
-        state = r["state"] + (f" in {_minutes(r['wall_time_s'])}" if r.get("wall_time_s") is not None else "")
-        lines.append(f"| {r['name']} | {state} | {steps} | {clock} | {resumes} | {saved} | {curve} |")
+        lines.append(f"| {r['name']} | {r['state']} | {steps} | {clock} | {resumes} | {saved} | {curve} |")
     for r in rows:
         if r.get("checkpoint_error"):
             lines.append(f"\n{r['name']}: {r['checkpoint_error']}")
