@@ -154,7 +154,7 @@ def check_line(line: str, block: Block) -> None:
         assert " ".join(line.split()) in readme_lines(), f"{block.name}: {line!r} is not a README command"
         return
     for part in line.split("&&"):
-        check_command(shlex.split(part), block)
+        check_command(shlex.split(part, comments=True), block)  # a trailing `# ...` is a shell comment
 
 
 def check_command(argv: list[str], block: Block) -> None:
