@@ -225,6 +225,9 @@ def test_transfer_grid_tables_and_resume(tmp_path):
     assert n_calls(out) == 4  # 2 trained methods x 2 seeds
     with open(os.path.join(out, "report.md")) as f:
         first = f.read()
+    # the options the runs were built with are in the report, not only the profile's note
+    assert f"`{json.dumps(config['model_kwargs'], sort_keys=True)}`" in first
+    assert '"buffer_size": 200' in first
 
     # rerun: every run finished, nothing is run again, the report is the same
     transfer_benchmark(out, config, run_fn=fake_transfer_run, progress=False)
@@ -331,7 +334,9 @@ def test_finetune_two_stages(tmp_path):
     assert set(data["summary"]) == {"finetune", "scratch_no_rep", "scratch_rep"}
     assert data["summary"]["scratch_no_rep"]["zero_shot"]["n"] == 0
     with open(os.path.join(out, "finetune_report.md")) as f:
-        lines = [line for line in f.read().splitlines() if line.startswith("| ") and "±" in line]
+        text = f.read()
+    assert f"`{json.dumps(config['model_kwargs'], sort_keys=True)}`" in text
+    lines = [line for line in text.splitlines() if line.startswith("| ") and "±" in line]
     assert len(lines) == 3
     # success and mean return, zero-shot and final; "from scratch w/o repr." has no zero-shot figure
     assert [line.count("±") for line in lines] == [4, 2, 4]

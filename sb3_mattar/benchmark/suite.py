@@ -30,7 +30,7 @@ from sb3_mattar.benchmark.profiles import FINETUNE_VARIANTS, get_family, get_met
 from sb3_mattar.benchmark.runner import RunFn, run_grid
 from sb3_mattar.benchmark.runs import finetune_run, methods_to_train, transfer_run
 from sb3_mattar.benchmark.spec import RunSpec, git_commit, load_finished, package_versions, run_dir, write_json
-from sb3_mattar.benchmark.tables import format_mean_std, mean_std, summarise_transfer, transfer_report
+from sb3_mattar.benchmark.tables import format_mean_std, mean_std, options_line, summarise_transfer, transfer_report
 
 CONFIG_FILE = "config.json"
 
@@ -308,6 +308,7 @@ def write_finetune_report(
         f"Profile {config['profile']}: {config['profile_note']}",
         f"Budget: {config['seeds']} seed(s), {config['finetune_steps']} steps per curve"
         + (f", MATTAR trained {config['timesteps']} steps on the sources first." if not config.get("init_from") else "."),
+        options_line(config),
         "",
         "Paper: fine-tuning the transferred policy learns faster and ends higher than learning from scratch"
         " (with or without z).",

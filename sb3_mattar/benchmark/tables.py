@@ -6,6 +6,7 @@ Everything here reads only the stored run results, so a report can be rebuilt at
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from typing import Any
 
@@ -282,6 +283,13 @@ def _row(cells: Sequence[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def options_line(config: dict[str, Any]) -> str:
+    """The MATTAR options every run was built with on top of the library's defaults (the profile's and
+    ``--model-kwargs``): the profile's note describes the profile, not what the command line overrode."""
+    options = json.dumps(config.get("model_kwargs") or {}, sort_keys=True)
+    return f"MATTAR options on top of the library defaults (profile and `--model-kwargs`): `{options}`."
+
+
 def transfer_report(summary: dict[str, Any], config: dict[str, Any]) -> str:
     """The whole Markdown report of a transfer benchmark."""
     family, sources, unseen = config["family"], config["sources"], config["unseen"]
@@ -293,6 +301,7 @@ def transfer_report(summary: dict[str, Any], config: dict[str, Any]) -> str:
         f"Profile {config['profile']}: {config['profile_note']}",
         f"Budget: {config['seeds']} seed(s), {config['timesteps']} training steps per run, "
         f"{config['adapt_steps']} adaptation steps per unseen task, {config['eval_episodes']} evaluation episodes per task.",
+        options_line(config),
         "",
         "## Zero-shot success rate (ours / paper, mean ± std over seeds)",
         "",
