@@ -467,6 +467,20 @@ def test_git_commit_is_the_one_the_process_started_with(monkeypatch):
         assert re.fullmatch(r"[0-9a-f]{40}(-dirty)?", first)
 
 
+def test_grid_workers_record_the_grid_process_commit(tmp_path, monkeypatch):
+    """A worker process spawned after a commit landed records the commit the grid started on, not HEAD."""
+    from sb3_mattar.benchmark import runner
+    from sb3_mattar.benchmark.spec import GIT_COMMIT_ENV
+
+    started_on = "f" * 40  # not this checkout's HEAD: a worker reading git would record another commit
+    monkeypatch.setattr(runner, "git_commit", lambda: started_on)
+    monkeypatch.setenv(GIT_COMMIT_ENV, "")  # restored (unset) after the test: run_grid sets it
+    out = str(tmp_path / "grid")
+    data = transfer_benchmark(out, tiny_config(seeds=2), n_jobs=2, run_fn=fake_transfer_run, progress=False)
+    assert len(data["runs"]) == 4
+    assert {run["git_commit"] for run in data["runs"]} == {started_on}
+
+
 def test_curve_resumed_from_a_file_without_returns_plots_what_it_has(tmp_path):
     """Checkpoints written before returns were kept resume with None for the old points."""
     from sb3_mattar.benchmark.plots import aligned_curves, plot_curves

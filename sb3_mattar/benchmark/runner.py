@@ -24,7 +24,17 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from sb3_mattar.benchmark.spec import RESULT_FILE, RunFn, RunSpec, execute, git_commit, load_finished, run_dir, write_json
+from sb3_mattar.benchmark.spec import (
+    GIT_COMMIT_ENV,
+    RESULT_FILE,
+    RunFn,
+    RunSpec,
+    execute,
+    git_commit,
+    load_finished,
+    run_dir,
+    write_json,
+)
 
 
 class RunFailedError(RuntimeError):
@@ -104,7 +114,8 @@ def run_grid(
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
     if not isinstance(n_jobs, int) or n_jobs < 1:
         raise ValueError(f"n_jobs must be an int >= 1, got {n_jobs!r}")
-    git_commit()  # the commit of the code this process imported, before a commit can land mid-grid
+    # the commit of the code this process imported, before a commit can land mid-grid; workers inherit it
+    os.environ[GIT_COMMIT_ENV] = git_commit() or ""
     names = [spec.name for spec in specs]
     if len(set(names)) != len(names):
         raise ValueError(f"two runs of the grid share a folder name: {names}")

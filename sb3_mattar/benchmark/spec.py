@@ -150,14 +150,23 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+# the grid process's commit, for its worker processes (empty: not a git checkout)
+GIT_COMMIT_ENV = "SB3_MATTAR_GIT_COMMIT"
+
+
 @functools.lru_cache(maxsize=1)
 def git_commit() -> str | None:
     """The git commit of the sb3_mattar checkout this process imported, or None outside a git checkout.
 
     Read once per process, at the first call (the benchmark makes it when a grid starts): a commit made while a
     long grid runs must not be recorded for code the process imported before it. ``-dirty`` is appended when
-    tracked files differed from that commit.
+    tracked files differed from that commit. A worker process of a grid (``n_jobs > 1``) takes the grid
+    process's commit from ``$SB3_MATTAR_GIT_COMMIT``, set by :func:`~sb3_mattar.benchmark.runner.run_grid`:
+    a worker spawned later must not read a commit made since.
     """
+    inherited = os.environ.get(GIT_COMMIT_ENV)
+    if inherited is not None:
+        return inherited or None
     here = os.path.dirname(os.path.abspath(__file__))
 
     def git(*args: str) -> str:
