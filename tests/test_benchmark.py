@@ -10,6 +10,7 @@ from __future__ import annotations
 import gc
 import json
 import os
+import pathlib
 import re
 import sys
 import weakref
@@ -25,6 +26,7 @@ from sb3_mattar.benchmark.runs import methods_to_train
 from sb3_mattar.benchmark.suite import finetune_benchmark, transfer_specs
 from sb3_mattar.mattar.task_rep import TaskRepresentation
 
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 CELL = re.compile(r"^(\d+\.\d+) ± (\d+\.\d+) / (?:(\d+\.\d+) ± (\d+\.\d+)|n/a)$")
 CALLS = "calls.log"
 
@@ -185,6 +187,19 @@ def check_transfer_outputs(out: str, config: dict) -> None:
 
 
 # -- tests ------------------------------------------------------------------------------------
+
+
+def test_spread_profiles_carry_spreads_own_settings_and_resolve_to_the_committed_grids():
+    """The Spread grids in docs/results/ ran with --model-kwargs; the profiles now hold the same settings, so
+    the documented commands without the flag resolve to the same run specs (and resume those runs)."""
+    for profile, folder in (("paper", "spread_paper"), ("quick", "spread_quick_v3_paperkw")):
+        with open(ROOT / "docs" / "results" / folder / "config.json") as f:
+            committed = json.load(f)["model_kwargs"]
+        assert resolve_config("spread", profile, command="x")["model_kwargs"] == committed
+    # the other families keep the library's gamma and learning rate
+    for family in ("gather", "navigation"):
+        kwargs = resolve_config(family, "paper", command="x")["model_kwargs"]
+        assert "gamma" not in kwargs and "learning_rate" not in kwargs and kwargs["gradient_steps"] == 0.25
 
 
 def test_config_resolution_and_errors():

@@ -15,7 +15,11 @@ mattar/Spread-4-v0:
     - mattar/Spread-2-v0
     - mattar/Spread-7-v0
     - mattar/Spread-9-v0
-  learning_rate: !!float 5e-4
+  # Spread's own settings (docs/results.md, "Learning the sources"): pymarl's gamma 0.99 and lr 5e-4
+  # learnt Spread-4 about half as well per step; batches capped at 128 agent-episodes
+  learning_rate: !!float 1e-3
+  gamma: 0.95
+  batch_agents: 128
   batch_size: 32
   buffer_size: 5000
   target_update_interval: 200

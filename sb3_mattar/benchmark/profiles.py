@@ -115,6 +115,12 @@ def paper_key(env_id: str) -> int | str:
     return size if size is not None else task_label(env_id)
 
 
+# Spread's own settings: gamma 0.95 and lr 1e-3 learnt Spread-4 about twice as well per step as pymarl's 0.99
+# and 5e-4 (the library's defaults, which Gather, Navigation and the rendezvous test learn at), and a batch
+# capped at 128 agent-episodes keeps a Spread-9 update near a Spread-4 one (docs/results.md, "Learning the
+# sources"; the quick profile before and after: "Rerun on today's code").
+SPREAD_KWARGS: dict[str, Any] = {"gamma": 0.95, "learning_rate": 1e-3, "batch_agents": 128, "gradient_steps": 1}
+
 # ---------------------------------------------------------------------------------------------
 # Profiles
 # ---------------------------------------------------------------------------------------------
@@ -214,6 +220,7 @@ PROFILES: dict[str, Profile] = {
             # epsilon anneals over each task's own steps: a fifth of a task's share (Spread 5k, Navigation
             # 2.5k). The 20k of before left epsilon near 0.4 on eight Navigation goals (12.5k steps each).
             exploration_fraction=0.2,
+            family_kwargs={"spread": SPREAD_KWARGS},
             note=(
                 "quick: 2 seeds, 100k training steps, 5k adaptation steps, batches of 8 episodes per task, "
                 "phase 1 on 5k samples per source with 300 explainer updates of 64 (the paper: 5 seeds, 2M steps, "
@@ -234,15 +241,22 @@ PROFILES: dict[str, Profile] = {
             # ~4 h per run here, a quarter fits 90 min, and per wall-clock second it learnt more
             # (docs/results.md, "Learning the sources"); the library default stays the authors' 1
             model_kwargs={"gradient_steps": 0.25},
-            # SMAX episodes are large (1.4 MB per 10m_vs_11m episode as float32): the authors' 5000 episodes
-            # per source would hold ~15 GB on the marine sources; float16 storage halves it, so two runs fit
-            # 24 GB (observations and states are unit features, see benchmarks/smax_float16.py)
-            family_kwargs={"smax-marines": {"obs_dtype": "float16"}, "smax-sz": {"obs_dtype": "float16"}},
+            family_kwargs={
+                # with Spread's own settings one update per episode (SPREAD_KWARGS) learnt Spread-4 more per
+                # wall-clock second than a quarter, under a 90-minute cap per run (docs/results.md, "The
+                # four-source run with `learning_rate=1e-3` and `gamma=0.95`")
+                "spread": SPREAD_KWARGS,
+                # SMAX episodes are large (1.4 MB per 10m_vs_11m episode as float32): the authors' 5000 episodes
+                # per source would hold ~15 GB on the marine sources; float16 storage halves it, so two runs
+                # fit 24 GB (observations and states are unit features, see benchmarks/smax_float16.py)
+                "smax-marines": {"obs_dtype": "float16"},
+                "smax-sz": {"obs_dtype": "float16"},
+            },
             # a tenth of each task's share: 50k on four sources, the authors' (and the library's) default
             exploration_fraction=0.1,
             note=(
                 "paper: the paper's budget (2M steps, 5 seeds, 50k adaptation steps, 32 episodes), with 0.25 "
-                "updates per collected episode (the authors': 1)."
+                "updates per collected episode (the authors': 1) except on Spread (1)."
             ),
         ),
     )
