@@ -13,6 +13,7 @@ import os
 import pathlib
 import re
 import sys
+import warnings
 import weakref
 
 import numpy as np
@@ -405,7 +406,11 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
 
     # the fine-tuning comparison, from the trained MATTAR model of the transfer benchmark
     ft_out = str(tmp_path / "finetune")
-    assert main(["finetune", "--profile", "tiny", "--init-from", out, "--out", ft_out, "--no-progress"]) == 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["finetune", "--profile", "tiny", "--init-from", out, "--out", ft_out, "--no-progress"]) == 0
+    # trained with the profile's settings: the loaded model and the from-scratch runs share them
+    assert not [w for w in caught if "fine-tunes with its own" in str(w.message)]
     with open(os.path.join(ft_out, "finetune_results.json")) as f:
         data = json.load(f)
     assert set(data["summary"]) == {"finetune", "scratch_no_rep", "scratch_rep"}
@@ -422,6 +427,10 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
         # a mean return at every point (Spread: the success reward, so return = success rate here)
         assert curve["return"][config["unseen"][0]] == pytest.approx(curve["success"][config["unseen"][0]])
     assert os.path.getsize(os.path.join(ft_out, "finetune_3.png")) > 1000
+    # settings the loaded model was not trained with apply to the from-scratch runs only: the user is told
+    other = ["--model-kwargs", '{"gamma": 0.9}', "--seeds", "1", "--out", str(tmp_path / "ft_gamma"), "--no-progress"]
+    with pytest.warns(UserWarning, match=r"fine-tunes with its own gamma=0\.99 \(from scratch: 0\.9\)"):
+        assert main(["finetune", "--profile", "tiny", "--init-from", out, *other]) == 0
 
 
 def test_navigation_case_study_section(tmp_path):

@@ -406,6 +406,23 @@ def methods_to_train(rows: Sequence[str]) -> list[str]:
 # -- fine-tuning (Section 4.2) -------------------------------------------------------------------
 
 
+def _warn_if_init_differs(model: Any, kwargs: dict[str, Any], init_from: str) -> None:
+    """A loaded model fine-tunes with the hyperparameters it was trained with, while the from-scratch runs take
+    ``kwargs``: name every scalar setting the two do not share, so the comparison's terms are not a surprise."""
+    differ = {
+        key: (getattr(model, key), value)
+        for key, value in kwargs.items()
+        if isinstance(value, int | float | str | bool) and hasattr(model, key) and getattr(model, key) != value
+    }
+    if differ:
+        listed = ", ".join(f"{key}={old!r} (from scratch: {new!r})" for key, (old, new) in sorted(differ.items()))
+        warnings.warn(
+            f"the model of {init_from} fine-tunes with its own {listed}; the from-scratch runs use the given "
+            "settings. Train the models with the same --model-kwargs (or profile) for a like-for-like comparison",
+            stacklevel=2,
+        )
+
+
 def finetune_run(spec: RunSpec, folder: str) -> dict[str, Any]:
     """One curve of the fine-tuning comparison on the target task ``spec.unseen[0]``.
 
@@ -431,6 +448,7 @@ def finetune_run(spec: RunSpec, folder: str) -> dict[str, Any]:
     if spec.method == "finetune":
         if spec.init_from:
             model = load_model(os.path.join(spec.init_from, MODEL_FILE))
+            _warn_if_init_differs(model, kwargs, spec.init_from)
         else:
             model = new_model(spec.sources, METHODS["mattar"], plain)
             model.learn(spec.timesteps)
