@@ -537,3 +537,28 @@ def test_a_report_warns_when_its_runs_trained_different_networks():
     assert "different networks" in text
     assert 'mattar seed 0, no_task_rep seed 0: `{"agent_id_bits": 0}`' in text
     assert 'no_task_rep seed 1: `{"agent_id_bits": 4}`' in text
+
+
+def test_every_curve_point_plays_its_own_episodes_and_a_resumed_curve_continues_their_seeds(monkeypatch):
+    """The points are independent samples (not one set of episodes replayed), and never the final evaluation's."""
+    from sb3_mattar.benchmark import runs
+
+    seeds: list[int] = []
+
+    def fake_evaluate(model, task, n_episodes, seed, z=None):
+        seeds.append(seed)
+        return {"success_rate": 1.0, "mean_return": 0.0, "mean_length": 1.0}
+
+    monkeypatch.setattr(runs, "evaluate_task", fake_evaluate)
+    task = "mattar/Spread-2-v0"
+    curve = runs.LearningCurveCallback([task], every=100, n_episodes=2, seed=100_000)
+    curve.model = None  # fake_evaluate needs none
+    for steps in (0, 100, 200):
+        curve.num_timesteps = steps
+        curve._record()
+    assert len(set(seeds)) == 3 and 100_000 not in seeds
+    resumed = runs.LearningCurveCallback([task], every=100, n_episodes=2, seed=100_000)
+    resumed.load_state({**curve.state_dict(), "steps": [0, 100], "success": {task: [1.0, 1.0]}})
+    resumed.model, resumed.num_timesteps = None, 200
+    resumed._record()
+    assert seeds[-1] == seeds[2]  # the third point plays the same episodes, interrupted or not

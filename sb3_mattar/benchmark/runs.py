@@ -32,6 +32,8 @@ DEFAULT_CHECKPOINT_S = 600.0
 METRICS = ("success_rate", "mean_return", "mean_length")
 # Offset of the evaluation envs' seeds, so evaluation never replays the training envs' episodes.
 EVAL_SEED_OFFSET = 100_000
+# Seeds between two learning-curve points' evaluation episodes (8 env copies take 8 seeds each).
+CURVE_SEED_STRIDE = 1000
 # The paper's mu objective (no locality term), compared on every MATTAR run whose own objective differs.
 PAPER_OBJECTIVE = {"lambda_loc": 0.0}
 
@@ -55,7 +57,9 @@ class LearningCurveCallback(BaseCallback):
     :param tasks: gymnasium ids of the tasks to evaluate.
     :param every: env steps between two points (0: no curve).
     :param n_episodes: episodes per task per point.
-    :param seed: seed of the evaluation envs.
+    :param seed: base seed of the evaluation envs. Point ``k`` plays its own episodes, seeded
+        ``seed + CURVE_SEED_STRIDE * (k + 1)``: the points are independent samples, none replays the final
+        evaluation's episodes (seeded ``seed``), and runs of one seed (the methods) share each point's episodes.
     :param stop_level: stop training once every task's success rate is at least this in the last two
         points (None: never).
     """
@@ -72,11 +76,17 @@ class LearningCurveCallback(BaseCallback):
         self.eval_time_s = 0.0
         self._next = every
 
+    def point_seed(self, k: int) -> int:
+        """Seed of the episodes of curve point ``k`` (0: the first)."""
+        return self.seed + CURVE_SEED_STRIDE * (k + 1)
+
     def _record(self) -> None:
         start = time.perf_counter()
+        # fresh episodes per point: with one set for all, the points were one sample read again and again
+        seed = self.point_seed(len(self.steps))
         self.steps.append(int(self.num_timesteps))
         for task in self.tasks:
-            metrics = evaluate_task(self.model, task, self.n_episodes, self.seed)
+            metrics = evaluate_task(self.model, task, self.n_episodes, seed)
             self.success[task].append(metrics["success_rate"])
             self.returns[task].append(metrics["mean_return"])
         self.eval_time_s += time.perf_counter() - start
