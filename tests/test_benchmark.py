@@ -553,8 +553,8 @@ def test_every_curve_point_plays_its_own_episodes_and_a_resumed_curve_continues_
     task = "mattar/Spread-2-v0"
     curve = runs.LearningCurveCallback([task], every=100, n_episodes=2, seed=100_000)
     curve.model = None  # fake_evaluate needs none
-    for steps in (0, 100, 200):
-        curve.num_timesteps = steps
+    for n_steps in (0, 100, 200):
+        curve.num_timesteps = n_steps
         curve._record()
     assert len(set(seeds)) == 3 and 100_000 not in seeds
     resumed = runs.LearningCurveCallback([task], every=100, n_episodes=2, seed=100_000)
