@@ -104,7 +104,11 @@ def _common(parser: argparse.ArgumentParser) -> None:
         "--curve-every", type=steps, help="env steps between learning-curve points, 0: none (default: the profile's)"
     )
     parser.add_argument("--model-kwargs", type=json_dict, help="extra MATTAR constructor options as JSON")
-    parser.add_argument("--out", required=True, help="output folder (reruns resume from it)")
+    parser.add_argument(
+        "--out",
+        required=True,
+        help="output folder (reruns resume from it; several processes given the same command share its runs)",
+    )
     parser.add_argument("--n-jobs", type=int, default=1, help="parallel runs on this machine (processes)")
     parser.add_argument("--backend", choices=("local", "ray"), default="local", help="run locally or as Ray tasks")
     parser.add_argument("--ray-address", help="Ray cluster address (default: start a local Ray)")

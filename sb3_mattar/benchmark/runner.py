@@ -9,6 +9,10 @@ Backends:
 
 Every backend ends the same way: this process writes ``<out>/runs/<run>/result.json`` from the
 dictionary the run returned, so the tables built from any backend are the same.
+
+Local runs are claimed (:mod:`sb3_mattar.benchmark.claims`), so several processes given the same
+command and folder share its runs: each run is done once, a process waits for the runs that others
+hold, and runs one itself if its holder ends without a result.
 """
 
 from __future__ import annotations
@@ -18,23 +22,29 @@ import json
 import multiprocessing
 import os
 import threading
+import time
 import traceback
 from collections.abc import Iterator, Sequence
 from typing import Any
 
 from tqdm.auto import tqdm
 
+from sb3_mattar.benchmark.claims import execute_claimed
 from sb3_mattar.benchmark.spec import (
     GIT_COMMIT_ENV,
     RESULT_FILE,
     RunFn,
     RunSpec,
-    execute,
     git_commit,
     load_finished,
     run_dir,
     write_json,
 )
+
+# seconds between looks at the runs another process holds
+HELD_POLL_S = 30.0
+
+Outcome = dict[str, Any] | BaseException | None  # a result, the run's error, or None: held by another process
 
 
 class RunFailedError(RuntimeError):
@@ -42,23 +52,41 @@ class RunFailedError(RuntimeError):
 
 
 def _local_results(
-    run_fn: RunFn, todo: Sequence[tuple[RunSpec, str]], n_jobs: int
-) -> Iterator[tuple[RunSpec, dict[str, Any] | BaseException]]:
+    run_fn: RunFn, todo: Sequence[tuple[RunSpec, str]], n_jobs: int, force: bool
+) -> Iterator[tuple[RunSpec, Outcome]]:
     # torch threads: every run's work goes through MATTAR's methods, which use the model's n_threads
     # (default 1, so n_jobs processes keep to n_jobs cores)
     if n_jobs == 1:
         for spec, folder in todo:
             try:
-                yield spec, execute(run_fn, spec, folder)
+                yield spec, execute_claimed(run_fn, spec, folder, force)
             except Exception as error:  # keep going: one broken run must not lose the others
                 yield spec, error
         return
     context = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(max_workers=n_jobs, mp_context=context) as pool:
-        futures = {pool.submit(execute, run_fn, spec, folder): spec for spec, folder in todo}
+        # each worker claims its run when it starts it, so another process can take the runs not started yet
+        futures = {pool.submit(execute_claimed, run_fn, spec, folder, force): spec for spec, folder in todo}
         for future in concurrent.futures.as_completed(futures):
             error = future.exception()
             yield futures[future], (error if error is not None else future.result())
+
+
+def _held_results(run_fn: RunFn, held: list[tuple[RunSpec, str]]) -> Iterator[tuple[RunSpec, Outcome]]:
+    """Wait for the runs other processes hold; a run whose holder ended without a result is run here."""
+    while held:
+        time.sleep(HELD_POLL_S)
+        waiting = []
+        for spec, folder in held:
+            try:
+                outcome = execute_claimed(run_fn, spec, folder)
+            except Exception as error:
+                outcome = error
+            if outcome is None:
+                waiting.append((spec, folder))
+            else:
+                yield spec, outcome
+        held = waiting
 
 
 class _ProgressWatcher:
@@ -86,6 +114,30 @@ class _ProgressWatcher:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join()
+
+
+def _store(
+    stream: Iterator[tuple[RunSpec, Outcome]],
+    out_dir: str,
+    results: dict[str, dict[str, Any]],
+    failures: list[tuple[str, BaseException]],
+    bar: tqdm,
+) -> list[tuple[RunSpec, str]]:
+    """Write and keep each finished run's result, note each failure; return the runs held by other processes."""
+    held = []
+    for spec, outcome in stream:
+        if outcome is None:
+            held.append((spec, run_dir(out_dir, spec)))
+            bar.write(f"run {spec.name} is held by another process; waiting for its result")
+            continue
+        if isinstance(outcome, BaseException):
+            failures.append((spec.name, outcome))
+            bar.write(f"run {spec.name} failed: {outcome!r}")
+        else:
+            write_json(os.path.join(run_dir(out_dir, spec), RESULT_FILE), outcome)
+            results[spec.name] = outcome
+        bar.update()
+    return held
 
 
 def run_grid(
@@ -135,19 +187,13 @@ def run_grid(
 
         stream = ray_results(run_fn, todo, address=ray_address)
     else:
-        stream = _local_results(run_fn, todo, n_jobs)
+        stream = _local_results(run_fn, todo, n_jobs, force)
 
-    failures = []
+    failures: list[tuple[str, BaseException]] = []
     with tqdm(total=len(specs), initial=len(results), desc="benchmark runs", unit="run", disable=not progress) as bar:
         watcher = _ProgressWatcher([folder for _, folder in todo], bar) if progress and todo else None
-        for spec, outcome in stream:
-            if isinstance(outcome, BaseException):
-                failures.append((spec.name, outcome))
-                bar.write(f"run {spec.name} failed: {outcome!r}")
-            else:
-                write_json(os.path.join(run_dir(out_dir, spec), RESULT_FILE), outcome)
-                results[spec.name] = outcome
-            bar.update()
+        held = _store(stream, out_dir, results, failures, bar)
+        _store(_held_results(run_fn, held), out_dir, results, failures, bar)
         if watcher is not None:
             watcher.stop()
     if failures:

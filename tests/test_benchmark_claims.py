@@ -1,0 +1,102 @@
+"""Several processes on one benchmark folder: each run is done once, and a dead holder blocks nothing.
+
+The runs are fake (``test_benchmark``'s deterministic figures) and slowed down, so that the
+processes overlap; the grids are real ``transfer_benchmark`` calls in real processes.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import time
+
+from test_benchmark import fake_transfer_run, n_calls, tiny_config
+
+from sb3_mattar.benchmark import RunSpec, runner, transfer_benchmark
+from sb3_mattar.benchmark.claims import RunClaim
+
+PIDS = "pids.log"
+ENDED = "holder_ended"
+
+
+def slow_fake_run(spec: RunSpec, folder: str) -> dict:
+    """``fake_transfer_run`` after a second, noting which process ran it and when it started."""
+    with open(os.path.join(folder, PIDS), "a") as f:
+        f.write(f"{os.getpid()} {time.time()}\n")
+    time.sleep(1.0)
+    return fake_transfer_run(spec, folder)
+
+
+def share_grid(out: str, config: dict) -> None:
+    """One of the processes given the same command: the whole grid, polling the held runs often."""
+    runner.HELD_POLL_S = 0.2
+    transfer_benchmark(out, config, run_fn=slow_fake_run, progress=False)
+
+
+def hold_claim(folder: str, seconds: float, taken) -> None:
+    """Hold a run's claim for a while, then end without a result (a run killed mid-training)."""
+    claim = RunClaim(folder)
+    assert claim.acquire()
+    taken.set()
+    time.sleep(seconds)
+    with open(os.path.join(folder, ENDED), "w") as f:
+        f.write(str(time.time()))
+    os._exit(0)  # no release: the kernel drops the lock when the process ends
+
+
+def starts(out: str) -> dict[str, list[tuple[int, float]]]:
+    """Run name -> (process id, start time) of every time it ran."""
+    found = {}
+    for name in sorted(os.listdir(os.path.join(out, "runs"))):
+        with open(os.path.join(out, "runs", name, PIDS)) as f:
+            found[name] = [(int(pid), float(when)) for pid, when in (line.split() for line in f)]
+    return found
+
+
+def test_a_claim_is_exclusive_until_released(tmp_path):
+    first, second = RunClaim(str(tmp_path / "run")), RunClaim(str(tmp_path / "run"))
+    assert first.acquire() and first.acquire()  # holding it already is holding it
+    assert not second.acquire()
+    assert first.holder()["pid"] == os.getpid()
+    first.release()
+    assert second.acquire()
+    second.release()
+
+
+def test_two_processes_share_one_grid_and_each_run_is_done_once(tmp_path):
+    config = tiny_config(seeds=3)
+    alone = str(tmp_path / "alone")
+    transfer_benchmark(alone, config, run_fn=fake_transfer_run, progress=False)
+
+    shared = str(tmp_path / "shared")
+    context = multiprocessing.get_context("spawn")
+    workers = [context.Process(target=share_grid, args=(shared, config)) for _ in range(2)]
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join(timeout=120)
+    assert [worker.exitcode for worker in workers] == [0, 0]
+    assert n_calls(shared) == 6  # 2 trained methods x 3 seeds, none twice
+    assert {pid for runs in starts(shared).values() for pid, _ in runs} == {w.pid for w in workers}
+    with open(os.path.join(alone, "report.md")) as f, open(os.path.join(shared, "report.md")) as g:
+        assert g.read() == f.read()
+
+
+def test_a_run_held_by_a_process_that_dies_is_run_by_the_one_waiting(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(runner, "HELD_POLL_S", 0.2)
+    out = str(tmp_path / "grid")
+    config = tiny_config(seeds=2, methods=["mattar"])
+    context = multiprocessing.get_context("spawn")
+    taken = context.Event()
+    holder = context.Process(target=hold_claim, args=(os.path.join(out, "runs", "mattar_seed0"), 3.0, taken))
+    holder.start()
+    assert taken.wait(timeout=60)
+    transfer_benchmark(out, config, run_fn=slow_fake_run, progress=False)
+    holder.join(timeout=60)
+    assert "mattar_seed0 is held by another process" in capsys.readouterr().out
+    assert n_calls(out) == 2
+    ran = starts(out)
+    assert [pid for runs in ran.values() for pid, _ in runs] == [os.getpid()] * 2
+    # seed 0 ran here once its holder had gone: the grid waited for it rather than skipping it or running it twice
+    with open(os.path.join(out, "runs", "mattar_seed0", ENDED)) as f:
+        assert ran["mattar_seed0"][0][1] >= float(f.read())
