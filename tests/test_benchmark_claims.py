@@ -13,7 +13,8 @@ import time
 from test_benchmark import fake_transfer_run, n_calls, tiny_config
 
 from sb3_mattar.benchmark import RunSpec, runner, transfer_benchmark
-from sb3_mattar.benchmark.claims import RunClaim
+from sb3_mattar.benchmark.claims import RunClaim, claim_holder
+from sb3_mattar.benchmark.status import format_status, grid_status
 
 PIDS = "pids.log"
 ENDED = "holder_ended"
@@ -61,6 +62,26 @@ def test_a_claim_is_exclusive_until_released(tmp_path):
     first.release()
     assert second.acquire()
     second.release()
+
+
+def test_status_names_the_process_that_holds_a_run_and_nobody_once_it_ended(tmp_path):
+    out = str(tmp_path / "grid")
+    transfer_benchmark(out, tiny_config(seeds=2, methods=["mattar"]), run_fn=fake_transfer_run, progress=False)
+    folder = os.path.join(out, "runs", "mattar_seed1")
+    os.remove(os.path.join(folder, "result.json"))  # as if it were running again
+    assert claim_holder(folder) is None  # the finished runs left their claim files, unheld
+    context = multiprocessing.get_context("spawn")
+    taken = context.Event()
+    holder = context.Process(target=hold_claim, args=(folder, 2.0, taken))
+    holder.start()
+    assert taken.wait(timeout=60)
+    assert claim_holder(folder)["pid"] == holder.pid
+    rows = {row["name"]: row for row in grid_status(out)["runs"]}
+    assert rows["mattar_seed0"]["holder"] is None
+    assert f"(pid {holder.pid} on " in format_status(grid_status(out))
+    holder.join(timeout=60)
+    assert claim_holder(folder) is None
+    assert "(pid " not in format_status(grid_status(out))
 
 
 def test_two_processes_share_one_grid_and_each_run_is_done_once(tmp_path):

@@ -66,6 +66,42 @@ class RunClaim:
             return None
 
 
+def _locked_inodes() -> set[str] | None:
+    """``major:minor:inode`` of every file with a lock on it now (Linux's ``/proc/locks``), or None elsewhere."""
+    try:
+        with open("/proc/locks") as f:
+            lines = f.read().splitlines()
+    except OSError:
+        return None
+    # "1: FLOCK  ADVISORY  WRITE 28165 fe:00:5408996 0 EOF" (blocked waiters have a "->" field first)
+    return {fields[5] for fields in (line.replace("->", "").split() for line in lines) if len(fields) > 5}
+
+
+def claim_holder(folder: str) -> dict[str, Any] | None:
+    """Who holds the run's claim now (host, pid, since), without taking it; None if nobody does.
+
+    Reads Linux's ``/proc/locks``; where that is missing, the last holder written in the file is
+    returned if its process still lives on this host.
+    """
+    path = os.path.join(folder, CLAIM_FILE)
+    try:
+        stat = os.stat(path)
+    except OSError:
+        return None
+    holder = RunClaim(folder).holder()
+    locked = _locked_inodes()
+    if locked is not None:
+        held = f"{os.major(stat.st_dev):02x}:{os.minor(stat.st_dev):02x}:{stat.st_ino}" in locked
+        return holder if held and holder else None
+    if not holder or holder.get("host") != socket.gethostname():
+        return None
+    try:
+        os.kill(int(holder["pid"]), 0)
+    except (OSError, ValueError, KeyError):
+        return None
+    return holder
+
+
 def execute_claimed(run_fn: RunFn, spec: RunSpec, folder: str, force: bool = False) -> dict[str, Any] | None:
     """Do one run unless another process holds it; return its result, or None while it is held elsewhere.
 

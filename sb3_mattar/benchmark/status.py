@@ -14,6 +14,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+from sb3_mattar.benchmark.claims import claim_holder
 from sb3_mattar.benchmark.runs import CHECKPOINT_FILE, PROGRESS_FILE, TRAINED_FILE
 from sb3_mattar.benchmark.spec import RESULT_FILE, RunSpec, run_dir
 from sb3_mattar.benchmark.suite import CONFIG_FILE, finetune_specs, transfer_specs
@@ -63,13 +64,15 @@ def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str
 
     :return: ``name``, ``state`` (one of :data:`STATES`) and what the files tell: ``steps`` / ``total``,
         ``policy_train_s`` / ``max_train_s``, ``resumes``, ``checkpoint_age_s``, ``progress_age_s``,
-        ``last_point`` (the last learning-curve point) and ``stale`` (checkpoints set aside).
+        ``last_point`` (the last learning-curve point), ``stale`` (checkpoints set aside) and ``holder``
+        (the host and process id running it now, where one holds its claim).
     """
     now = time.time() if now is None else now
     row: dict[str, Any] = {"name": spec.name, "state": "not started", "total": spec.timesteps, "max_train_s": spec.max_train_s}
     if not os.path.isdir(folder):
         return row
     row["stale"] = sorted(name for name in os.listdir(folder) if name.startswith("checkpoint.stale-"))
+    row["holder"] = claim_holder(folder)
     result = _read_json(os.path.join(folder, RESULT_FILE))
     if result is not None and result.get("complete") and result.get("spec") == spec.to_dict():
         row["state"] = "finished"
@@ -158,7 +161,9 @@ def format_status(status: dict[str, Any]) -> str:
         if r.get("progress_age_s") is not None:
             steps += f" ({_minutes(r['progress_age_s'])} ago)"
         resumes = "-" if r.get("resumes") is None else str(r["resumes"])
-        lines.append(f"| {r['name']} | {r['state']} | {steps} | {clock} | {resumes} | {saved} | {curve} |")
+        holder = r.get("holder")
+        state = r["state"] + (f" (pid {holder['pid']} on {holder['host']})" if holder else "")
+        lines.append(f"| {r['name']} | {state} | {steps} | {clock} | {resumes} | {saved} | {curve} |")
     for r in rows:
         if r.get("checkpoint_error"):
             lines.append(f"\n{r['name']}: {r['checkpoint_error']}")
