@@ -41,7 +41,8 @@ SMOKE_ARGS = [
 
 
 def _jax_env(request: pytest.FixtureRequest, tmp_path) -> dict[str, str]:
-    cache = request.config.cache.mkdir("sb3_mattar_jax") if request.config.cache is not None else tmp_path / "jax"
+    cache_plugin = getattr(request.config, "cache", None)  # absent under -p no:cacheprovider
+    cache = cache_plugin.mkdir("sb3_mattar_jax") if cache_plugin is not None else tmp_path / "jax"
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
     env["XLA_FLAGS"] = " ".join([env.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]).strip()
     return {**env, "OMP_NUM_THREADS": "1"}
