@@ -11,6 +11,7 @@ import matplotlib
 matplotlib.use("Agg")  # files only; never needs a display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
 
 
 def _points(curve: dict[str, Any], task: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
@@ -41,6 +42,51 @@ def aligned_curves(
     return steps, np.stack([np.interp(steps, s, v) for s, v in usable])
 
 
+def _seeds(n: int) -> str:
+    return f"{n} seed{'s' * (n > 1)}"
+
+
+def draw_curves(
+    ax: Any,
+    curves_by_label: dict[str, Sequence[dict[str, Any]]],
+    task: str,
+    metric: str = "success",
+    seeds_in_label: bool = True,
+) -> list[int]:
+    """Draw one line per method (mean over seeds), shaded between the worst and best seed, on ``ax``.
+
+    :param ax: a matplotlib axes.
+    :param curves_by_label: method label -> its seeds' curves.
+    :param task: the task whose curve is drawn.
+    :param metric: ``"success"`` (success rate) or ``"return"`` (mean return).
+    :param seeds_in_label: name each line's number of seeds in its legend label.
+    :return: the number of seeds of each line drawn (empty: nothing drawn).
+    """
+    counts = []
+    for label, curves in curves_by_label.items():
+        aligned = aligned_curves(curves, task, metric)
+        if aligned is None:
+            continue
+        steps, values = aligned
+        (line,) = ax.plot(steps, values.mean(axis=0), label=f"{label} ({_seeds(len(values))})" if seeds_in_label else label)
+        ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color=line.get_color(), alpha=0.2)
+        counts.append(len(values))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1e3:g}k" if x else "0"))
+    ax.set(xlabel="env steps", ylabel="success rate" if metric == "success" else "mean return")
+    if metric == "success":
+        ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    return counts
+
+
+def _save(fig: Any, path: str, rect: tuple[float, float, float, float] = (0, 0, 1, 1)) -> str:
+    fig.tight_layout(rect=rect)
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def plot_curves(
     curves_by_label: dict[str, Sequence[dict[str, Any]]],
     task: str,
@@ -58,26 +104,36 @@ def plot_curves(
     :return: ``path``, or None when there was nothing to plot (no file written).
     """
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    drawn = False
-    for label, curves in curves_by_label.items():
-        aligned = aligned_curves(curves, task, metric)
-        if aligned is None:
-            continue
-        steps, values = aligned
-        (line,) = ax.plot(steps, values.mean(axis=0), label=f"{label} ({len(values)} seed{'s' * (len(values) > 1)})")
-        ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color=line.get_color(), alpha=0.2)
-        drawn = True
-    if not drawn:
+    if not draw_curves(ax, curves_by_label, task, metric):
         plt.close(fig)
         return None
-    ylabel = "success rate" if metric == "success" else "mean return"
-    ax.set(xlabel="env steps", ylabel=ylabel, title=title or task.split("/")[-1])
-    if metric == "success":
-        ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
+    ax.set_title(title or task.split("/")[-1])
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
+
+
+def plot_panels(
+    panels: Sequence[tuple[str, dict[str, Sequence[dict[str, Any]]], str]], path: str, metric: str = "success"
+) -> str | None:
+    """One PNG with a panel per ``(title, curves_by_label, task)``, side by side, one legend for all.
+
+    :param panels: per panel its title, its method label -> seeds' curves, and its task.
+    :param path: PNG file to write.
+    :param metric: ``"success"`` or ``"return"``.
+    :return: ``path``, or None when no panel had anything to plot (no file written).
+    """
+    if not panels:
+        return None
+    wide = len(panels) >= 3
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.4 if wide else 4.0), squeeze=False)
+    legend: dict[str, Any] = {}
+    for ax, (title, curves_by_label, task) in zip(axes[0], panels, strict=True):
+        counts = draw_curves(ax, curves_by_label, task, metric, seeds_in_label=False)
+        seeds = _seeds(counts[0]) if len(set(counts)) == 1 else "seeds " + " / ".join(map(str, counts))
+        ax.set_title(f"{title} ({seeds})" if counts else f"{title} (no run yet)", fontsize=10)
+        legend.update(zip(*reversed(ax.get_legend_handles_labels()), strict=True))
+    if not legend:
+        plt.close(fig)
+        return None
+    fig.legend(list(legend.values()), list(legend), loc="lower center", ncol=3 if wide else 1, fontsize=8)
+    return _save(fig, path, rect=(0, 0.1 if wide else 0.2, 1, 1))  # room below the panels for the legend

@@ -1,0 +1,57 @@
+"""benchmarks/finetune_figure.py: one panel per fine-tuning grid, from a grid folder or its committed copies."""
+
+from __future__ import annotations
+
+import glob
+import importlib.util
+import os
+import shutil
+
+import numpy as np
+import pytest
+from test_benchmark import fake_finetune_run
+
+from sb3_mattar.benchmark import resolve_config
+from sb3_mattar.benchmark.suite import finetune_benchmark
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _module():
+    path = os.path.join(HERE, os.pardir, "benchmarks", "finetune_figure.py")
+    spec = importlib.util.spec_from_file_location("finetune_figure", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_panel_per_grid_from_either_layout_and_the_last_point_is_the_seed_mean(tmp_path, capsys):
+    figure = _module()
+    grid = str(tmp_path / "grid")
+    config = {**resolve_config("spread", "tiny", seeds=2, command="test"), "init_from": None}
+    data = finetune_benchmark(grid, config, run_fn=fake_finetune_run, progress=False)
+    copies = tmp_path / "copies"  # as committed under docs/results/: <run>_result.json, flat
+    copies.mkdir()
+    for path in glob.glob(os.path.join(grid, "runs", "*", "result.json")):
+        shutil.copy(path, copies / f"{os.path.basename(os.path.dirname(path))}_result.json")
+
+    out = str(tmp_path / "figure4.png")
+    figure.main([grid, str(copies), "--out", out])
+    assert os.path.getsize(out) > 1000
+    lines = capsys.readouterr().out.splitlines()
+    rows = [line for line in lines if "|" in line]
+    assert len(rows) == 2 * 3  # two panels, three variants each
+    target = config["unseen"][0]
+    for run_key, label in (("finetune", "MATTAR fine-tuning"), ("scratch_rep", "Learn from scratch w/ repr.")):
+        last = np.mean([r["figures"]["curve"]["success"][target][-1] for r in data["runs"] if r["spec"]["method"] == run_key])
+        for row in rows:
+            if label in row:
+                assert "2 seed(s)" in row
+                assert row.split("|")[4].strip().endswith(f"{last:.2f}")
+
+
+def test_a_folder_without_finished_runs_is_a_message(tmp_path):
+    figure = _module()
+    with pytest.raises(SystemExit):
+        figure.main([str(tmp_path), "--out", str(tmp_path / "x.png")])
+    assert not os.path.exists(tmp_path / "x.png")
