@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from sb3_mattar.benchmark import RunFailedError, RunSpec, rebuild_report, resolve_config, run_grid, transfer_benchmark
+from sb3_mattar.benchmark import runs as runs_module
 from sb3_mattar.benchmark.cli import main, steps
 from sb3_mattar.benchmark.paper import paper_cell
 from sb3_mattar.benchmark.profiles import METHODS, paper_key, task_label
@@ -365,7 +366,7 @@ def test_finetune_two_stages(tmp_path):
     assert len(data["runs"]) == 6
 
 
-def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
+def test_real_tiny_transfer_end_to_end(tmp_path, capsys, monkeypatch):
     """The acceptance test: the real MATTAR, the tiny profile, through the command line."""
     out = str(tmp_path / "tiny")
     assert main(["transfer", "--profile", "tiny", "--family", "spread", "--out", out, "--no-progress"]) == 0
@@ -431,6 +432,28 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys):
     other = ["--model-kwargs", '{"gamma": 0.9}', "--seeds", "1", "--out", str(tmp_path / "ft_gamma"), "--no-progress"]
     with pytest.warns(UserWarning, match=r"fine-tunes with its own gamma=0\.99 \(from scratch: 0\.9\)"):
         assert main(["finetune", "--profile", "tiny", "--init-from", out, *other]) == 0
+
+    # --finetune-eps: the fine-tuned policy starts exploring the target there; learning from scratch still at 1
+    starts = {}
+
+    def spy(model, task, steps, callback):
+        starts.setdefault("eps", []).append(model.exploration_initial_eps)
+        return real_learn_on(model, task, steps, callback)
+
+    real_learn_on = runs_module.learn_on
+    monkeypatch.setattr(runs_module, "learn_on", spy)
+    eps_out = str(tmp_path / "ft_eps")
+    args = ["finetune", "--profile", "tiny", "--init-from", out, "--finetune-eps", "0.05", "--out", eps_out, "--no-progress"]
+    assert main(args) == 0
+    assert starts["eps"] == [0.05, 1.0]  # finetune, then scratch_rep (scratch_no_rep learns without learn_on)
+    with open(os.path.join(eps_out, "finetune_results.json")) as f:
+        specs = {r["spec"]["method"]: r["spec"] for r in json.load(f)["runs"]}
+    assert specs["finetune"]["finetune_eps"] == 0.05
+    assert "finetune_eps" not in specs["scratch_no_rep"] and "finetune_eps" not in specs["scratch_rep"]
+    with open(os.path.join(eps_out, "finetune_report.md")) as f:
+        assert "MATTAR fine-tuning starts at epsilon 0.05 on the target" in f.read()
+    with open(os.path.join(ft_out, "finetune_report.md")) as f:
+        assert "every variant starts at the model's initial epsilon" in f.read()
 
 
 def test_navigation_case_study_section(tmp_path):

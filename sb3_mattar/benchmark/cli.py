@@ -20,6 +20,7 @@ import os
 import shlex
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from sb3_mattar.benchmark.profiles import FAMILIES, METHODS, PROFILES
 
@@ -133,6 +134,28 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
         return f"{text} (default: %(default)s)"
 
 
+def _finetune_parser(sub: Any, details: dict[str, Any]) -> None:
+    """The ``finetune`` command's options."""
+    finetune = sub.add_parser(
+        "finetune",
+        help="fine-tune the transferred policy vs learning from scratch",
+        description="Fine-tune the transferred MATTAR policy on one unseen task against learning from scratch "
+        "(with and without a task representation), the paper's Figure 4.",
+        **details,
+    )
+    _common(finetune)
+    finetune.add_argument("--target", help="the unseen task to fine-tune on (default: the family's first unseen task)")
+    finetune.add_argument("--finetune-steps", type=steps, help="steps of each fine-tuning / from-scratch run")
+    finetune.add_argument("--init-from", help="a transfer benchmark folder whose trained MATTAR models are reused")
+    finetune.add_argument(
+        "--finetune-eps",
+        type=float,
+        help="epsilon at which the fine-tuned policy starts exploring the target, then decays as the model's "
+        "schedule (default: the model's initial epsilon, as for a new task; the authors' pymarl code keeps the "
+        "loaded model's step counter, so theirs explores at the final epsilon, 0.05)",
+    )
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m sb3_mattar.benchmark",
@@ -169,17 +192,7 @@ def make_parser() -> argparse.ArgumentParser:
         "and evaluations left out, resumed sessions added up): a budget at or under --timesteps that fits a session "
         "(default: no cap)",
     )
-    finetune = sub.add_parser(
-        "finetune",
-        help="fine-tune the transferred policy vs learning from scratch",
-        description="Fine-tune the transferred MATTAR policy on one unseen task against learning from scratch "
-        "(with and without a task representation), the paper's Figure 4.",
-        **details,
-    )
-    _common(finetune)
-    finetune.add_argument("--target", help="the unseen task to fine-tune on (default: the family's first unseen task)")
-    finetune.add_argument("--finetune-steps", type=steps, help="steps of each fine-tuning / from-scratch run")
-    finetune.add_argument("--init-from", help="a transfer benchmark folder whose trained MATTAR models are reused")
+    _finetune_parser(sub, details)
     report = sub.add_parser("report", help="rebuild the tables, plots and JSON of an output folder")
     report.add_argument("--out", required=True, help="output folder of a transfer or finetune benchmark")
     status = sub.add_parser(
@@ -254,6 +267,10 @@ def _run(args: argparse.Namespace) -> int:
         config = resolve_config(**common, unseen=[args.target] if args.target else None, finetune_steps=args.finetune_steps)
         config["unseen"] = config["unseen"][:1]
         config["init_from"] = args.init_from
+        if args.finetune_eps is not None:
+            if not 0 <= args.finetune_eps <= 1:
+                raise ValueError(f"--finetune-eps must be an epsilon in [0, 1], got {args.finetune_eps}")
+            config["finetune_eps"] = args.finetune_eps
         finetune_benchmark(args.out, config, **run)
         report_file = os.path.join(args.out, "finetune_report.md")
     with open(report_file) as f:

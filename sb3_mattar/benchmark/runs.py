@@ -463,6 +463,8 @@ def finetune_run(spec: RunSpec, folder: str) -> dict[str, Any]:
             model = new_model(spec.sources, METHODS["mattar"], plain)
             model.learn(spec.timesteps)
         rep = adapt(model, target, spec)
+        if spec.finetune_eps is not None:
+            model.exploration_initial_eps = spec.finetune_eps  # the target's decay starts here, not at 1
     elif spec.method == "scratch_no_rep":
         model = new_model([target], METHODS["no_task_rep"], plain)
     elif spec.method == "scratch_rep":

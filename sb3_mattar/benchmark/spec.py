@@ -41,6 +41,10 @@ class RunSpec:
         rate is at least this in two learning-curve points in a row (None: train ``timesteps``).
     :param max_train_s: end the training on the sources once the policy has trained this many seconds of
         wall-clock (phase 1 and evaluations left out, resumed sessions added up; None: no cap).
+    :param finetune_eps: finetune only, the ``finetune`` variant: the epsilon its exploration of the target
+        starts at (then the model's linear decay to its final epsilon). None: the model's
+        ``exploration_initial_eps``, as for any task new to it. The authors' pymarl code restores the step
+        counter with a loaded checkpoint, so their fine-tuning explores at the final epsilon throughout.
     """
 
     kind: str
@@ -59,6 +63,7 @@ class RunSpec:
     init_from: str | None = None
     stop_when_solved: float | None = None
     max_train_s: float | None = None
+    finetune_eps: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("transfer", "finetune"):
@@ -79,6 +84,9 @@ class RunSpec:
         cap = self.max_train_s
         if cap is not None and (isinstance(cap, bool) or not isinstance(cap, int | float) or not cap > 0):
             raise ValueError(f"RunSpec.max_train_s must be a number of seconds > 0 or None, got {cap!r}")
+        eps = self.finetune_eps
+        if eps is not None and (isinstance(eps, bool) or not isinstance(eps, int | float) or not 0 <= eps <= 1):
+            raise ValueError(f"RunSpec.finetune_eps must be an epsilon in [0, 1] or None, got {eps!r}")
 
     @property
     def name(self) -> str:
@@ -89,7 +97,7 @@ class RunSpec:
         data = dataclasses.asdict(self)
         data["sources"] = list(self.sources)
         data["unseen"] = list(self.unseen)
-        for key in ("stop_when_solved", "max_train_s"):
+        for key in ("stop_when_solved", "max_train_s", "finetune_eps"):
             if data[key] is None:
                 del data[key]  # the specs of runs made before the option stay the same
         return data

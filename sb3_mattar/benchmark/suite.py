@@ -256,7 +256,9 @@ def finetune_specs(config: dict[str, Any], z_by_seed: dict[int, list[float]] | N
         specs = []
         for seed in range(config["seeds"]):
             init_from = os.path.join(init, "runs", f"mattar_seed{seed}") if init else None
-            specs.append(_spec(config, "finetune", "finetune", seed, init_from=init_from))
+            # the exploration option is the fine-tuned policy's alone: the from-scratch runs start at epsilon 1 either way
+            eps = config.get("finetune_eps")
+            specs.append(_spec(config, "finetune", "finetune", seed, init_from=init_from, finetune_eps=eps))
             specs.append(_spec(config, "finetune", "scratch_no_rep", seed))
         return specs
     return [
@@ -290,6 +292,16 @@ def _finetune_table(by_variant: dict[str, list[dict[str, Any]]]) -> tuple[list[s
     return lines, summary
 
 
+def _exploration_line(config: dict[str, Any]) -> str:
+    eps = config.get("finetune_eps")
+    if eps is None:
+        return "Exploration: every variant starts at the model's initial epsilon on the target, as on a new task."
+    return (
+        f"Exploration: MATTAR fine-tuning starts at epsilon {eps:g} on the target (`--finetune-eps`); learning from"
+        " scratch at the model's initial epsilon."
+    )
+
+
 def write_finetune_report(
     out_dir: str, results: Sequence[dict[str, Any]], config: dict[str, Any], wall_time_s: float | None
 ) -> dict[str, Any]:
@@ -309,6 +321,7 @@ def write_finetune_report(
         f"Budget: {config['seeds']} seed(s), {config['finetune_steps']} steps per curve"
         + (f", MATTAR trained {config['timesteps']} steps on the sources first." if not config.get("init_from") else "."),
         options_line(config),
+        _exploration_line(config),
         "",
         "Paper: fine-tuning the transferred policy learns faster and ends higher than learning from scratch"
         " (with or without z).",
