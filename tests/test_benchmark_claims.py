@@ -78,6 +78,7 @@ def test_status_names_the_process_that_holds_a_run_and_nobody_once_it_ended(tmp_
     assert claim_holder(folder)["pid"] == holder.pid
     rows = {row["name"]: row for row in grid_status(out)["runs"]}
     assert rows["mattar_seed0"]["holder"] is None
+    assert rows["mattar_seed1"]["state"] == "started"  # held, though it has written no progress yet
     assert f"(pid {holder.pid} on " in format_status(grid_status(out))
     holder.join(timeout=60)
     assert claim_holder(folder) is None

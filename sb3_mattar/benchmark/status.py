@@ -93,6 +93,8 @@ def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str
     checkpoint = os.path.join(folder, CHECKPOINT_FILE)
     if os.path.exists(checkpoint):
         row.update(state="training", checkpoint_age_s=_age_s(checkpoint, now), **_checkpoint_state(checkpoint, spec))
+    if row["state"] == "not started" and row["holder"]:
+        row["state"] = "started"  # claimed, before its first progress file (a fine-tuning run adapting, say)
     return row
 
 
