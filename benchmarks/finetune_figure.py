@@ -5,7 +5,8 @@
 
 Each folder is one ``benchmark finetune`` grid (``runs/*/result.json``) or the committed copies of its
 results (``*_result.json``). A panel draws MATTAR fine-tuning and learning from scratch with and without z
-(mean over seeds, shaded between the worst and best seed); ``--metric return`` draws mean returns. It also
+(mean over seeds, shaded between the worst and best seed); ``--metric return`` draws mean returns and
+``--titles`` names the panels (default: each grid's target). It also
 prints, per target, each variant's mean success at the first and the last curve point, and the seeds behind it.
 """
 
@@ -74,11 +75,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("folders", nargs="+", help="fine-tuning grid folders, one panel each, in this order")
     parser.add_argument("--out", required=True, help="PNG file to write")
     parser.add_argument("--metric", choices=("success", "return"), default="success")
+    parser.add_argument("--titles", nargs="+", help="one title per folder (default: each grid's target)")
     args = parser.parse_args(argv)
+    if args.titles and len(args.titles) != len(args.folders):
+        parser.error(f"--titles gives {len(args.titles)} titles for {len(args.folders)} folders")
     try:
         panels = [panel(folder) for folder in args.folders]
     except ValueError as error:
         parser.error(str(error))
+    if args.titles:
+        panels = [(title, curves, target) for title, (_, curves, target) in zip(args.titles, panels, strict=True)]
     print("\n".join(summary(panels, args.metric)))
     if plot_panels(panels, args.out, args.metric) is None:
         parser.error("no curve to draw in any folder")

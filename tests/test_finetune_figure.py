@@ -54,4 +54,6 @@ def test_a_folder_without_finished_runs_is_a_message(tmp_path):
     figure = _module()
     with pytest.raises(SystemExit):
         figure.main([str(tmp_path), "--out", str(tmp_path / "x.png")])
+    with pytest.raises(SystemExit):  # a title per folder or none
+        figure.main([str(tmp_path), str(tmp_path), "--titles", "one", "--out", str(tmp_path / "x.png")])
     assert not os.path.exists(tmp_path / "x.png")
