@@ -3,26 +3,20 @@
 from __future__ import annotations
 
 import glob
-import importlib.util
 import os
 import shutil
 
 import numpy as np
 import pytest
+from _scripts import benchmark_script
 from test_benchmark import fake_finetune_run
 
 from sb3_mattar.benchmark import resolve_config
 from sb3_mattar.benchmark.suite import finetune_benchmark
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-
 
 def _module():
-    path = os.path.join(HERE, os.pardir, "benchmarks", "finetune_figure.py")
-    spec = importlib.util.spec_from_file_location("finetune_figure", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark_script("finetune_figure")
 
 
 def test_a_panel_per_grid_from_either_layout_and_the_last_point_is_the_seed_mean(tmp_path, capsys):

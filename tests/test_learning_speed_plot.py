@@ -2,18 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
-import os
-
-HERE = os.path.dirname(os.path.abspath(__file__))
+from _scripts import benchmark_script
 
 
 def _module():
-    path = os.path.join(HERE, os.pardir, "benchmarks", "learning_speed.py")
-    spec = importlib.util.spec_from_file_location("learning_speed", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark_script("learning_speed")
 
 
 def _run(points):
