@@ -122,8 +122,12 @@ def _store(
     results: dict[str, dict[str, Any]],
     failures: list[tuple[str, BaseException]],
     bar: tqdm,
+    write: bool,
 ) -> list[tuple[RunSpec, str]]:
-    """Write and keep each finished run's result, note each failure; return the runs held by other processes."""
+    """Keep each finished run's result (``write``: and store it), note each failure; return the runs others hold.
+
+    Local runs store their result themselves, under their claim; Ray's workers may not share this file system.
+    """
     held = []
     for spec, outcome in stream:
         if outcome is None:
@@ -134,7 +138,8 @@ def _store(
             failures.append((spec.name, outcome))
             bar.write(f"run {spec.name} failed: {outcome!r}")
         else:
-            write_json(os.path.join(run_dir(out_dir, spec), RESULT_FILE), outcome)
+            if write:
+                write_json(os.path.join(run_dir(out_dir, spec), RESULT_FILE), outcome)
             results[spec.name] = outcome
         bar.update()
     return held
@@ -192,8 +197,8 @@ def run_grid(
     failures: list[tuple[str, BaseException]] = []
     with tqdm(total=len(specs), initial=len(results), desc="benchmark runs", unit="run", disable=not progress) as bar:
         watcher = _ProgressWatcher([folder for _, folder in todo], bar) if progress and todo else None
-        held = _store(stream, out_dir, results, failures, bar)
-        _store(_held_results(run_fn, held), out_dir, results, failures, bar)
+        held = _store(stream, out_dir, results, failures, bar, write=backend == "ray")
+        _store(_held_results(run_fn, held), out_dir, results, failures, bar, write=False)
         if watcher is not None:
             watcher.stop()
     if failures:
