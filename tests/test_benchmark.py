@@ -427,6 +427,11 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys, monkeypatch):
         assert all(0.0 <= x <= 1.0 and (x * n) == round(x * n) for x in curve["success"][config["unseen"][0]])
         # a mean return at every point (Spread: the success reward, so return = success rate here)
         assert curve["return"][config["unseen"][0]] == pytest.approx(curve["success"][config["unseen"][0]])
+        # its progress file carries the curve too (fine-tuning keeps no checkpoint: `benchmark status` reads it)
+        with open(os.path.join(ft_out, "runs", run["spec"]["method"] + "_seed0", "progress.json")) as f:
+            progress = json.load(f)
+        assert progress["total"] == config["finetune_steps"] and progress["steps"] <= curve["steps"][-1]
+        assert progress["curve"]["steps"] == curve["steps"][: len(progress["curve"]["steps"])]
     assert os.path.getsize(os.path.join(ft_out, "finetune_3.png")) > 1000
     # settings the loaded model was not trained with apply to the from-scratch runs only: the user is told
     other = ["--model-kwargs", '{"gamma": 0.9}', "--seeds", "1", "--out", str(tmp_path / "ft_gamma"), "--no-progress"]

@@ -65,6 +65,14 @@ def test_status_reads_every_state_of_a_run(tmp_path):
     assert row["max_train_s"] == 600.0 and 0 <= row["checkpoint_age_s"] < 600
     assert row["stale"] == ["checkpoint.stale-20261217-101010.zip"]
     assert rows["no_task_rep_seed1"]["state"] == "not started"
+    # a run without checkpoints (fine-tuning): its own budget and its curve so far, from the progress file
+    started = run_dir(out, by_name["no_task_rep_seed1"])
+    write_json(os.path.join(started, PROGRESS_FILE), {"steps": 30_000, "total": 100_000, "curve": curve})
+    row = {row["name"]: row for row in grid_status(out)["runs"]}["no_task_rep_seed1"]
+    assert row["state"] == "started" and (row["steps"], row["total"]) == (30_000, 100_000)
+    assert row["last_point"]["success"] == {"mattar/Spread-2-v0": 0.75, "mattar/Spread-3-v0": 0.25}
+    assert "| no_task_rep_seed1 | started | 30k / 100k (0 min ago) |" in format_status(grid_status(out))
+    os.remove(os.path.join(started, PROGRESS_FILE))
 
     text = format_status(grid_status(out))
     assert "1 finished, 1 adapting, 1 training, 1 not started" in text

@@ -138,22 +138,28 @@ class LearningCurveCallback(BaseCallback):
 
 
 class ProgressFileCallback(BaseCallback):
-    """Write ``{"steps", "total"}`` to ``progress.json`` now and then, for the grid's progress bar.
+    """Write ``{"steps", "total"}`` to ``progress.json`` now and then, for the grid's progress bar and
+    ``benchmark status``.
 
     :param folder: the run's folder.
     :param total: env steps this ``learn`` call will take.
     :param every: env steps between two writes.
+    :param curve: a learning curve to write beside them (a run that keeps no checkpoint, e.g. fine-tuning:
+        ``benchmark status`` shows its last point).
     """
 
-    def __init__(self, folder: str, total: int, every: int | None = None) -> None:
+    def __init__(self, folder: str, total: int, every: int | None = None, curve: LearningCurveCallback | None = None) -> None:
         super().__init__(verbose=0)
-        self.path, self.total = os.path.join(folder, PROGRESS_FILE), total
+        self.path, self.total, self.curve = os.path.join(folder, PROGRESS_FILE), total, curve
         self.every = every or max(1_000, total // 100)
         self._next = 0
 
     def _on_step(self) -> bool:
         if self.num_timesteps >= self._next:
-            write_json(self.path, {"steps": int(self.num_timesteps), "total": self.total})
+            progress: dict[str, Any] = {"steps": int(self.num_timesteps), "total": self.total}
+            if self.curve is not None:
+                progress["curve"] = self.curve.to_dict()
+            write_json(self.path, progress)
             self._next = self.num_timesteps + self.every
         return True
 
@@ -480,10 +486,11 @@ def finetune_run(spec: RunSpec, folder: str) -> dict[str, Any]:
     zero_shot = evaluate_task(model, target, spec.eval_episodes, eval_seed) if spec.method != "scratch_no_rep" else None
 
     start, timer = time.perf_counter(), CollectionTimer(curve)
+    callbacks = CallbackList([curve, timer, ProgressFileCallback(folder, spec.finetune_steps, curve=curve)])
     if spec.method == "scratch_no_rep":
-        model.learn(spec.finetune_steps, callback=CallbackList([curve, timer]))
+        model.learn(spec.finetune_steps, callback=callbacks)
     else:
-        learn_on(model, target, spec.finetune_steps, CallbackList([curve, timer]))
+        learn_on(model, target, spec.finetune_steps, callbacks)
     timing["learn"] = time.perf_counter() - start - curve.eval_time_s
     final = evaluate_task(model, target, spec.eval_episodes, eval_seed)
     figures = {"curve": curve.to_dict(), "task_rep": rep, "zero_shot": zero_shot, "final": final, "timing_s": timing}
