@@ -89,8 +89,9 @@ def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str
     progress = _read_json(os.path.join(folder, PROGRESS_FILE))
     if progress is not None:
         age = _age_s(os.path.join(folder, PROGRESS_FILE), now)
-        row.update(state="started", steps=progress.get("steps"), progress_age_s=age, last_point=_last_point(progress.get("curve")))
-        row["total"] = progress.get("total", row["total"])  # a fine-tuning run's own budget
+        row.update(state="started", steps=progress.get("steps"), progress_age_s=age)
+        # a fine-tuning run (no checkpoint): its own budget and its curve so far
+        row.update(total=progress.get("total", row["total"]), last_point=_last_point(progress.get("curve")))
     checkpoint = os.path.join(folder, CHECKPOINT_FILE)
     if os.path.exists(checkpoint):
         row.update(state="training", checkpoint_age_s=_age_s(checkpoint, now), **_checkpoint_state(checkpoint, spec))
