@@ -405,7 +405,16 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys, monkeypatch):
         section = f.read().split("mu's objective with and without the locality term")[1]
     assert re.search(r"\| MATTAR, the paper's objective \(lambda_loc = 0\) \| \d\.\d\d ± ", section), section
 
-    # the fine-tuning comparison, from the trained MATTAR model of the transfer benchmark
+    # the fine-tuning comparison, from the trained MATTAR model of the transfer benchmark;
+    # where each variant's exploration of the target starts, as learn_on() finds the model
+    starts = []
+
+    def spy(model, task, steps, callback):
+        starts.append(model._initial_epsilon(task))
+        return real_learn_on(model, task, steps, callback)
+
+    real_learn_on = runs_module.learn_on
+    monkeypatch.setattr(runs_module, "learn_on", spy)
     ft_out = str(tmp_path / "finetune")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -438,27 +447,25 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys, monkeypatch):
     with pytest.warns(UserWarning, match=r"fine-tunes with its own gamma=0\.99 \(from scratch: 0\.9\)"):
         assert main(["finetune", "--profile", "tiny", "--init-from", out, *other]) == 0
 
-    # --finetune-eps: the fine-tuned policy starts exploring the target there; learning from scratch still at 1
-    starts = {}
-
-    def spy(model, task, steps, callback):
-        starts.setdefault("eps", []).append(model.exploration_initial_eps)
-        return real_learn_on(model, task, steps, callback)
-
-    real_learn_on = runs_module.learn_on
-    monkeypatch.setattr(runs_module, "learn_on", spy)
-    eps_out = str(tmp_path / "ft_eps")
-    args = ["finetune", "--profile", "tiny", "--init-from", out, "--finetune-eps", "0.05", "--out", eps_out, "--no-progress"]
-    assert main(args) == 0
-    assert starts["eps"] == [0.05, 1.0]  # finetune, then scratch_rep (scratch_no_rep learns without learn_on)
-    with open(os.path.join(eps_out, "finetune_results.json")) as f:
-        specs = {r["spec"]["method"]: r["spec"] for r in json.load(f)["runs"]}
+    # by default the fine-tuned policy explores the target at the final epsilon (the authors'); from scratch at 1
+    assert starts[:2] == [0.05, 1.0]  # finetune, then scratch_rep (scratch_no_rep learns without learn_on)
+    specs = {r["spec"]["method"]: r["spec"] for r in data["runs"]}
     assert specs["finetune"]["finetune_eps"] == 0.05
     assert "finetune_eps" not in specs["scratch_no_rep"] and "finetune_eps" not in specs["scratch_rep"]
-    with open(os.path.join(eps_out, "finetune_report.md")) as f:
-        assert "MATTAR fine-tuning starts at epsilon 0.05 on the target" in f.read()
     with open(os.path.join(ft_out, "finetune_report.md")) as f:
+        assert "MATTAR fine-tuning starts at epsilon 0.05 on the target" in f.read()
+    # --finetune-eps initial: the runs made before that default, exploring the target from the initial epsilon
+    del starts[:]
+    eps_out = str(tmp_path / "ft_eps")
+    args = ["finetune", "--profile", "tiny", "--init-from", out, "--finetune-eps", "initial", "--out", eps_out]
+    assert main([*args, "--no-progress"]) == 0
+    assert starts == [1.0, 1.0]
+    with open(os.path.join(eps_out, "finetune_results.json")) as f:
+        assert "finetune_eps" not in {r["spec"]["method"]: r["spec"] for r in json.load(f)["runs"]}["finetune"]
+    with open(os.path.join(eps_out, "finetune_report.md")) as f:
         assert "every variant starts at the model's initial epsilon" in f.read()
+    with pytest.raises(SystemExit):
+        main([*args[:-2], "--finetune-eps", "1.5", "--out", str(tmp_path / "bad")])
 
 
 def test_navigation_case_study_section(tmp_path):

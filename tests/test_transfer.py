@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_mattar import MATTAR, EntityGroup, EntityLayout, LayoutError, TaskRepresentation
 from sb3_mattar.mattar.transitions import TransitionData
@@ -208,3 +209,44 @@ def test_without_task_rep_any_task_evaluates_unregistered():
     with_rep = MATTAR("PINPolicy", SOURCES, **{**SMALL, "phase1_kwargs": {"steps": 200, "updates": 2}})
     with pytest.raises(KeyError, match="unknown task"):
         with_rep.evaluate("mattar/Navigation-unseen-2-v0", n_episodes=2)
+
+
+class _Epsilons(BaseCallback):
+    """Every exploration rate a rollout used."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rates: list[float] = []
+
+    def _on_step(self) -> bool:
+        self.rates.append(self.model.exploration_rate)
+        return True
+
+
+def _explored(model: MATTAR, task: str, steps: int = 200) -> list[float]:
+    rates = _Epsilons()
+    model.learn(steps, env=task, callback=rates)
+    return rates.rates
+
+
+def test_fine_tuning_an_adapted_task_explores_from_finetune_initial_eps(tmp_path):
+    """Fine-tuning keeps the transferred policy: an adapted task's decay starts at the final epsilon, not at 1."""
+    tiny = {**SMALL, "phase1_kwargs": {"steps": 400, "updates": 5}, "transfer_kwargs": {"updates": 5}}
+    model = MATTAR("PINPolicy", SOURCES, exploration_steps=400, **tiny)
+    model.learn(100)
+    unseen = "mattar/Navigation-unseen-0-v0"
+    model.adapt(unseen, steps=400)
+    assert set(_explored(model, unseen)) == {0.05}
+    # a task given its z by hand learns from scratch: exploring from epsilon 1, as the sources did
+    model.register_task("mattar/Navigation-unseen-1-v0", model.task_z(unseen), layout=model.model_layout)
+    rates = _explored(model, "mattar/Navigation-unseen-1-v0")
+    assert rates[0] == 1.0 and rates[-1] < 1.0
+    # the option, saved with the model: a decay from 0.5 on the task's own steps
+    model.finetune_initial_eps = 0.5
+    model.save(tmp_path / "model.zip")
+    loaded = MATTAR.load(tmp_path / "model.zip")
+    assert loaded.finetune_initial_eps == 0.5
+    rates = _explored(loaded, unseen, steps=400)
+    assert rates[0] == 0.5 and rates[-1] == pytest.approx(0.05) and rates == sorted(rates, reverse=True)
+    with pytest.raises(ValueError, match="finetune_initial_eps"):
+        MATTAR("PINPolicy", SOURCES, finetune_initial_eps=1.5, **tiny)

@@ -36,6 +36,19 @@ def steps(text: str) -> int:
     return int(value)
 
 
+def epsilon(text: str) -> float | None:
+    """An epsilon in [0, 1], or ``initial`` (None: the model's initial epsilon), for ``--finetune-eps``."""
+    if text == "initial":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an epsilon in [0, 1] or 'initial', got {text!r}") from None
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"expected an epsilon in [0, 1] or 'initial', got {text!r}")
+    return value
+
+
 def json_dict(text: str) -> dict:
     """A JSON object, e.g. ``--model-kwargs '{"n_envs": 4}'``."""
     try:
@@ -149,10 +162,12 @@ def _finetune_parser(sub: Any, details: dict[str, Any]) -> None:
     finetune.add_argument("--init-from", help="a transfer benchmark folder whose trained MATTAR models are reused")
     finetune.add_argument(
         "--finetune-eps",
-        type=float,
+        type=epsilon,
+        default=0.05,
         help="epsilon at which the fine-tuned policy starts exploring the target, then decays as the model's "
-        "schedule (default: the model's initial epsilon, as for a new task; the authors' pymarl code keeps the "
-        "loaded model's step counter, so theirs explores at the final epsilon, 0.05)",
+        "schedule (default: 0.05, the final epsilon, as the authors' code, which keeps the loaded model's step "
+        "counter; 'initial': the model's initial epsilon, as for a task new to it, which runs of version "
+        "0.1.0a0 before this default did)",
     )
 
 
@@ -268,8 +283,6 @@ def _run(args: argparse.Namespace) -> int:
         config["unseen"] = config["unseen"][:1]
         config["init_from"] = args.init_from
         if args.finetune_eps is not None:
-            if not 0 <= args.finetune_eps <= 1:
-                raise ValueError(f"--finetune-eps must be an epsilon in [0, 1], got {args.finetune_eps}")
             config["finetune_eps"] = args.finetune_eps
         finetune_benchmark(args.out, config, **run)
         report_file = os.path.join(args.out, "finetune_report.md")

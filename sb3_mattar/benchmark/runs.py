@@ -469,8 +469,8 @@ def finetune_run(spec: RunSpec, folder: str) -> dict[str, Any]:
             model = new_model(spec.sources, METHODS["mattar"], plain)
             model.learn(spec.timesteps)
         rep = adapt(model, target, spec)
-        if spec.finetune_eps is not None:
-            model.exploration_initial_eps = spec.finetune_eps  # the target's decay starts here, not at 1
+        # where the target's decay starts: None (runs made before the option) started it as on a new task
+        model.finetune_initial_eps = model.exploration_initial_eps if spec.finetune_eps is None else spec.finetune_eps
     elif spec.method == "scratch_no_rep":
         model = new_model([target], METHODS["no_task_rep"], plain)
     elif spec.method == "scratch_rep":

@@ -42,9 +42,10 @@ class RunSpec:
     :param max_train_s: end the training on the sources once the policy has trained this many seconds of
         wall-clock (phase 1 and evaluations left out, resumed sessions added up; None: no cap).
     :param finetune_eps: finetune only, the ``finetune`` variant: the epsilon its exploration of the target
-        starts at (then the model's linear decay to its final epsilon). None: the model's
-        ``exploration_initial_eps``, as for any task new to it. The authors' pymarl code restores the step
-        counter with a loaded checkpoint, so their fine-tuning explores at the final epsilon throughout.
+        starts at (then the model's linear decay to its final epsilon; MATTAR's ``finetune_initial_eps``). None:
+        the model's ``exploration_initial_eps``, as for a task new to it (the runs made before the option).
+        The authors' pymarl code restores the step counter with a loaded checkpoint, so their fine-tuning
+        explores at the final epsilon throughout (``benchmark finetune``'s default, 0.05).
     """
 
     kind: str

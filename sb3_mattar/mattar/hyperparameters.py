@@ -199,3 +199,6 @@ def validate_representation(model: MATTAR) -> None:
     check_number(t["lambda_h"], "transfer_kwargs['lambda_h']", what="weight of the entropy of mu; negative spreads mu")
     check_number(t["lambda_loc"], "transfer_kwargs['lambda_loc']", low=0.0, what="weight of the locality term")
     check_optional_dict(model.explainer_kwargs, "explainer_kwargs")
+    start = getattr(model, "finetune_initial_eps", None)
+    if start is not None:
+        check_number(start, "finetune_initial_eps", 0.0, 1.0, what="or None: exploration_final_eps")

@@ -51,6 +51,12 @@ class MATTAR(MultiTaskValueDecomposition):
         ``lambda_h``, ``lambda_loc``.
     :param explainer_kwargs: constructor arguments of the
         :class:`~sb3_mattar.mattar.explainer.RepresentationExplainer` (sizes, hypernetwork).
+    :param finetune_initial_eps: where the epsilon decay of a task registered by ``adapt()`` starts when
+        ``learn(env=...)`` fine-tunes on it (None: ``exploration_final_eps``, as the authors' code, which resumes
+        the step counter with the model). Starting at ``exploration_initial_eps`` instead fills the new task's
+        buffer with near-random episodes and can lose the transferred policy (docs/results.md, "Fine-tuning on
+        the hardest unseen tasks"). Source tasks, and tasks given a z by ``register_task``, start at
+        ``exploration_initial_eps``.
     :param kwargs: the learner's parameters (``learning_rate``, ``buffer_size``, ``gradient_steps``,
         ``use_task_rep``, ``task_rep_dim``, ``seed``, ``n_threads``... see
         :class:`~sb3_mattar.mattar.multitask.MultiTaskValueDecomposition`); the flat phase-1 and transfer
@@ -65,12 +71,14 @@ class MATTAR(MultiTaskValueDecomposition):
         phase1_kwargs: dict[str, Any] | None = None,
         transfer_kwargs: dict[str, Any] | None = None,
         explainer_kwargs: dict[str, Any] | None = None,
+        finetune_initial_eps: float | None = None,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
         flat = {name: kwargs.pop(name) for name in list(kwargs) if name in DEPRECATED_NAMES}
         self.phase1_kwargs, self.transfer_kwargs = grouped_settings(phase1_kwargs, transfer_kwargs, flat, "MATTAR")
         self.explainer_kwargs = dict(explainer_kwargs or {})
+        self.finetune_initial_eps = finetune_initial_eps
         self.explainer: RepresentationExplainer | None = None
         # task id -> TaskRepresentation.to_dict() of every task adapt() registered (saved)
         self.task_representations: dict[str, dict[str, Any]] = {}
@@ -84,6 +92,13 @@ class MATTAR(MultiTaskValueDecomposition):
     def _validate_hyperparameters(self) -> None:
         super()._validate_hyperparameters()
         validate_representation(self)
+
+    def _initial_epsilon(self, task_id: str) -> float:
+        """An adapted task fine-tunes a transferred policy: exploring it from epsilon 1 would discard that policy."""
+        if task_id not in self.task_representations:
+            return self.exploration_initial_eps
+        start = getattr(self, "finetune_initial_eps", None)  # absent from models saved before it existed
+        return self.exploration_final_eps if start is None else start
 
     def _setup_model(self) -> None:
         super()._setup_model()

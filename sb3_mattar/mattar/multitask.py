@@ -268,7 +268,12 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         """Epsilon of the linear decay, after this task's own steps (``"per_task"``) or all steps."""
         steps = runner.n_steps if self.exploration_schedule == "per_task" else self.num_timesteps
         frac = min(1.0, steps / max(1, self.exploration_steps))
-        return self.exploration_initial_eps + frac * (self.exploration_final_eps - self.exploration_initial_eps)
+        start = self._initial_epsilon(runner.info.task_id)
+        return start + frac * (self.exploration_final_eps - start)
+
+    def _initial_epsilon(self, task_id: str) -> float:
+        """Where ``task_id``'s epsilon decay starts (MATTAR starts an adapted task elsewhere)."""
+        return self.exploration_initial_eps
 
     @with_torch_threads
     def learn(
