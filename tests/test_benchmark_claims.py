@@ -10,11 +10,12 @@ import multiprocessing
 import os
 import time
 
-from test_benchmark import fake_transfer_run, n_calls, tiny_config
+from test_benchmark import fake_finetune_run, fake_transfer_run, n_calls, tiny_config
 
 from sb3_mattar.benchmark import RunSpec, runner, transfer_benchmark
 from sb3_mattar.benchmark.claims import RunClaim, claim_holder
 from sb3_mattar.benchmark.status import format_status, grid_status
+from sb3_mattar.benchmark.suite import finetune_benchmark
 
 PIDS = "pids.log"
 ENDED = "holder_ended"
@@ -26,6 +27,13 @@ def slow_fake_run(spec: RunSpec, folder: str) -> dict:
         f.write(f"{os.getpid()} {time.time()}\n")
     time.sleep(1.0)
     return fake_transfer_run(spec, folder)
+
+
+def noted_finetune_run(spec: RunSpec, folder: str) -> dict:
+    """``fake_finetune_run``, noting which process ran it and when it started."""
+    with open(os.path.join(folder, PIDS), "a") as f:
+        f.write(f"{os.getpid()} {time.time()}\n")
+    return fake_finetune_run(spec, folder)
 
 
 def share_grid(out: str, config: dict) -> None:
@@ -122,3 +130,24 @@ def test_a_run_held_by_a_process_that_dies_is_run_by_the_one_waiting(tmp_path, m
     # seed 0 ran here once its holder had gone: the grid waited for it rather than skipping it or running it twice
     with open(os.path.join(out, "runs", "mattar_seed0", ENDED)) as f:
         assert ran["mattar_seed0"][0][1] >= float(f.read())
+
+
+def test_a_finetune_grid_goes_on_with_the_seeds_whose_z_is_ready_while_another_process_holds_a_run(tmp_path, monkeypatch):
+    """Learning from scratch w/ repr. needs its seed's fine-tuned z only: it must not wait for the other seeds'."""
+    monkeypatch.setattr(runner, "HELD_POLL_S", 0.2)
+    out = str(tmp_path / "finetune")
+    config = {**tiny_config(seeds=2), "finetune_steps": 200}
+    context = multiprocessing.get_context("spawn")
+    taken = context.Event()
+    holder = context.Process(target=hold_claim, args=(os.path.join(out, "runs", "finetune_seed1"), 3.0, taken))
+    holder.start()
+    assert taken.wait(timeout=60)
+    data = finetune_benchmark(out, config, run_fn=noted_finetune_run, progress=False)
+    holder.join(timeout=60)
+    ran = starts(out)
+    assert all(len(runs) == 1 for runs in ran.values()) and len(ran) == 6  # every run once, here
+    with open(os.path.join(out, "runs", "finetune_seed1", ENDED)) as f:
+        held_until = float(f.read())
+    # seed 0's learning from scratch w/ repr. ran while seed 1's fine-tuning was held; seed 1's after it ran
+    assert ran["scratch_rep_seed0"][0][1] < held_until <= ran["finetune_seed1"][0][1] < ran["scratch_rep_seed1"][0][1]
+    assert {r["spec"]["method"] for r in data["runs"]} == {"finetune", "scratch_no_rep", "scratch_rep"}

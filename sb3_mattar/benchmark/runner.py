@@ -154,6 +154,7 @@ def run_grid(
     ray_address: str | None = None,
     force: bool = False,
     progress: bool = True,
+    wait_for_held: bool = True,
 ) -> list[dict[str, Any]]:
     """Run every spec not finished yet and return all results, in the order of ``specs``.
 
@@ -165,6 +166,8 @@ def run_grid(
     :param ray_address: Ray cluster address (None: start a local Ray).
     :param force: run again even where a finished result exists.
     :param progress: show a progress bar over the whole grid.
+    :param wait_for_held: wait for the runs other processes hold; False returns without them (only the
+        finished runs' results, in the order of ``specs``), e.g. to start work that needs only some of them.
     :raises RunFailedError: after all other runs finished, if any run raised.
     """
     if backend not in ("local", "ray"):
@@ -198,10 +201,11 @@ def run_grid(
     with tqdm(total=len(specs), initial=len(results), desc="benchmark runs", unit="run", disable=not progress) as bar:
         watcher = _ProgressWatcher([folder for _, folder in todo], bar) if progress and todo else None
         held = _store(stream, out_dir, results, failures, bar, write=backend == "ray")
-        _store(_held_results(run_fn, held), out_dir, results, failures, bar, write=False)
+        if wait_for_held:
+            _store(_held_results(run_fn, held), out_dir, results, failures, bar, write=False)
         if watcher is not None:
             watcher.stop()
     if failures:
         details = "\n".join(f"- {name}:\n{''.join(traceback.format_exception(error))}" for name, error in failures)
         raise RunFailedError(f"{len(failures)} of {len(specs)} runs failed (the others are stored):\n{details}")
-    return [results[spec.name] for spec in specs]
+    return [results[spec.name] for spec in specs if spec.name in results]

@@ -231,7 +231,7 @@ def rebuild_report(out_dir: str) -> dict[str, Any]:
         config = json.load(f)
     if config.get("kind") == "finetune":
         first = _finished(out_dir, finetune_specs(config))
-        z_by_seed = {r["spec"]["seed"]: r["figures"]["task_rep"]["z"] for r in first if r["spec"]["method"] == "finetune"}
+        z_by_seed = _z_by_seed(first)
         results = first + (_finished(out_dir, finetune_specs(config, z_by_seed)) if z_by_seed else [])
         writer = write_finetune_report
     else:
@@ -360,13 +360,25 @@ def finetune_benchmark(
 
     Two stages: fine-tuning and learning from scratch without z, then learning from scratch with
     the z that each seed's fine-tuning run inferred (the paper feeds "the same task representation").
-    ``config["init_from"]``, a transfer benchmark folder, reuses its trained MATTAR models.
+    ``config["init_from"]``, a transfer benchmark folder, reuses its trained MATTAR models. Where other
+    processes hold some of stage 1's runs (the same command in another shell), this one goes on with the
+    stage-2 runs whose z is ready before it waits for theirs.
     """
     config = {**config, "kind": "finetune"}
     os.makedirs(out_dir, exist_ok=True)
     write_json(os.path.join(out_dir, CONFIG_FILE), config)
     start = time.perf_counter()
-    first = run_grid(finetune_specs(config), out_dir, run_fn, n_jobs, backend, ray_address, force, progress)
-    z_by_seed = {r["spec"]["seed"]: r["figures"]["task_rep"]["z"] for r in first if r["spec"]["method"] == "finetune"}
-    second = run_grid(finetune_specs(config, z_by_seed), out_dir, run_fn, n_jobs, backend, ray_address, force, progress)
+    grid = {"run_fn": run_fn, "n_jobs": n_jobs, "backend": backend, "ray_address": ray_address, "progress": progress}
+    stage1 = finetune_specs(config)
+    if not force:  # (force reruns every run: one pass per stage, or a second pass would only load them)
+        done = run_grid(stage1, out_dir, wait_for_held=False, **grid)
+        if _z_by_seed(done):
+            run_grid(finetune_specs(config, _z_by_seed(done)), out_dir, wait_for_held=False, **grid)
+    first = run_grid(stage1, out_dir, force=force, **grid)
+    second = run_grid(finetune_specs(config, _z_by_seed(first)), out_dir, force=force, **grid)
     return write_finetune_report(out_dir, first + second, config, time.perf_counter() - start)
+
+
+def _z_by_seed(results: list[dict[str, Any]]) -> dict[int, list[float]]:
+    """The z each seed's finished fine-tuning run inferred (what its learning from scratch w/ repr. is fed)."""
+    return {r["spec"]["seed"]: r["figures"]["task_rep"]["z"] for r in results if r["spec"]["method"] == "finetune"}
