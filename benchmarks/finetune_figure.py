@@ -4,7 +4,9 @@
         docs/results/gather_finetune_15 docs/results/gather_finetune_10 --out docs/results/finetune_figure4.png
 
 Each folder is one ``benchmark finetune`` grid (``runs/*/result.json``) or the committed copies of its
-results (``*_result.json``). A panel draws MATTAR fine-tuning and learning from scratch with and without z
+results (``*_result.json``); ``GRID_A+GRID_B`` draws the grids of one target in one panel (e.g. fine-tuning
+with two ``--finetune-eps``, each fine-tuning curve labelled with where its exploration started; a run both
+grids hold is drawn once). A panel draws MATTAR fine-tuning and learning from scratch with and without z
 (mean over seeds, shaded between the worst and best seed); ``--metric return`` draws mean returns and
 ``--titles`` names the panels (default: each grid's target). It also
 prints, per target, each variant's mean success at the first and the last curve point, and the seeds behind it.
@@ -37,20 +39,38 @@ def finished_runs(folder: str) -> list[dict[str, Any]]:
     return runs
 
 
-def panel(folder: str) -> tuple[str, dict[str, list[dict[str, Any]]], str]:
-    """``(title, variant label -> seeds' curves, target)`` of one grid.
+def _exploration(eps: float | None) -> str:
+    return "initial epsilon" if eps is None else f"epsilon {eps:g}"
 
-    :raises ValueError: if the folder holds no finished fine-tuning run.
+
+def panel(folders: str) -> tuple[str, dict[str, list[dict[str, Any]]], str]:
+    """``(title, variant label -> seeds' curves, target)`` of one grid, or of the ``+``-joined grids of one target.
+
+    :raises ValueError: if a folder holds no finished fine-tuning run, or the grids have different targets.
     """
-    runs = finished_runs(folder)
-    if not runs:
-        raise ValueError(f"{folder!r} holds no finished fine-tuning run (runs/*/result.json or *_result.json)")
-    target = runs[0]["spec"]["unseen"][0]
+    runs: dict[tuple[str, int, float | None], dict[str, Any]] = {}
+    targets = set()
+    for folder in folders.split("+"):
+        found = finished_runs(folder)
+        if not found:
+            raise ValueError(f"{folder!r} holds no finished fine-tuning run (runs/*/result.json or *_result.json)")
+        for run in found:
+            spec = run["spec"]
+            runs.setdefault((spec["method"], spec["seed"], spec.get("finetune_eps")), run)
+            targets.add(spec["unseen"][0])
+    if len(targets) > 1:
+        raise ValueError(f"{folders!r} joins grids of different targets: {sorted(targets)}")
+    target = targets.pop()
+    start_eps = sorted({eps for method, _, eps in runs if method == "finetune"}, key=lambda e: -1.0 if e is None else e)
+    lines = [(key, eps) for key in FINETUNE_VARIANTS for eps in (start_eps if key == "finetune" else [None])]
+    # the first fine-tuning curve keeps its place (and colour) as in a one-grid panel; the others come last
+    lines = lines[:1] + lines[len(start_eps) :] + lines[1 : len(start_eps)]
     curves: dict[str, list[dict[str, Any]]] = {}
-    for key, label in FINETUNE_VARIANTS.items():
-        found = [r["figures"]["curve"] for r in runs if r["spec"]["method"] == key]
+    for key, eps in lines:
+        found = [r["figures"]["curve"] for (m, _, e), r in runs.items() if m == key and (key != "finetune" or e == eps)]
         if found:
-            curves[label] = found
+            label = FINETUNE_VARIANTS[key]
+            curves[f"{label} ({_exploration(eps)})" if key == "finetune" and len(start_eps) > 1 else label] = found
     return target.split("/")[-1].removesuffix("-v0"), curves, target
 
 

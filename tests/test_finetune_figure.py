@@ -51,3 +51,26 @@ def test_a_folder_without_finished_runs_is_a_message(tmp_path):
     with pytest.raises(SystemExit):  # a title per folder or none
         figure.main([str(tmp_path), str(tmp_path), "--titles", "one", "--out", str(tmp_path / "x.png")])
     assert not os.path.exists(tmp_path / "x.png")
+
+
+def test_grids_joined_by_a_plus_share_one_panel_and_their_common_runs_are_drawn_once(tmp_path, capsys):
+    figure = _module()
+    config = {**resolve_config("spread", "tiny", seeds=2, command="test"), "init_from": None}
+    first, second = str(tmp_path / "eps_initial"), str(tmp_path / "eps_005")
+    finetune_benchmark(first, config, run_fn=fake_finetune_run, progress=False)
+    finetune_benchmark(second, {**config, "finetune_eps": 0.05}, run_fn=fake_finetune_run, progress=False)
+    title, curves, _ = figure.panel(f"{first}+{second}")
+    assert list(curves) == [
+        "MATTAR fine-tuning (initial epsilon)",
+        "Learn from scratch w/o repr.",
+        "Learn from scratch w/ repr.",
+        "MATTAR fine-tuning (epsilon 0.05)",
+    ]
+    assert all(len(seeds) == 2 for seeds in curves.values())  # the from-scratch runs of both grids, once
+    out = str(tmp_path / "joined.png")
+    figure.main([f"{first}+{second}", "--out", out])
+    assert os.path.getsize(out) > 1000 and len([line for line in capsys.readouterr().out.splitlines() if "|" in line]) == 4
+    other = str(tmp_path / "other_target")
+    finetune_benchmark(other, {**config, "unseen": ["mattar/Spread-5-v0"]}, run_fn=fake_finetune_run, progress=False)
+    with pytest.raises(ValueError, match="different targets"):
+        figure.panel(f"{first}+{other}")
