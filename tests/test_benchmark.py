@@ -19,8 +19,15 @@ import weakref
 import numpy as np
 import pytest
 
-from sb3_mattar.benchmark import RunFailedError, RunSpec, rebuild_report, resolve_config, run_grid, transfer_benchmark
-from sb3_mattar.benchmark import runs as runs_module
+from sb3_mattar.benchmark import (
+    RunFailedError,
+    RunSpec,
+    finetune_runs,
+    rebuild_report,
+    resolve_config,
+    run_grid,
+    transfer_benchmark,
+)
 from sb3_mattar.benchmark.cli import main, steps
 from sb3_mattar.benchmark.paper import paper_cell
 from sb3_mattar.benchmark.profiles import METHODS, paper_key, task_label
@@ -413,8 +420,8 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys, monkeypatch):
         starts.append(model._initial_epsilon(task))
         return real_learn_on(model, task, steps, callback)
 
-    real_learn_on = runs_module.learn_on
-    monkeypatch.setattr(runs_module, "learn_on", spy)
+    real_learn_on = finetune_runs.learn_on
+    monkeypatch.setattr(finetune_runs, "learn_on", spy)
     ft_out = str(tmp_path / "finetune")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -436,7 +443,7 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys, monkeypatch):
         assert all(0.0 <= x <= 1.0 and (x * n) == round(x * n) for x in curve["success"][config["unseen"][0]])
         # a mean return at every point (Spread: the success reward, so return = success rate here)
         assert curve["return"][config["unseen"][0]] == pytest.approx(curve["success"][config["unseen"][0]])
-        # its progress file carries the curve too (fine-tuning keeps no checkpoint: `benchmark status` reads it)
+        # its progress file carries the curve too (newer than its checkpoint's: `benchmark status` reads it)
         with open(os.path.join(ft_out, "runs", run["spec"]["method"] + "_seed0", "progress.json")) as f:
             progress = json.load(f)
         assert progress["total"] == config["finetune_steps"] and progress["steps"] <= curve["steps"][-1]

@@ -11,6 +11,7 @@ import time
 
 import pytest
 
+from sb3_mattar.benchmark.finetune_runs import finetune_run
 from sb3_mattar.benchmark.runs import CHECKPOINT_ENV, CHECKPOINT_FILE, TRAINED_FILE, checkpoint_interval_s, transfer_run
 from sb3_mattar.benchmark.spec import RunSpec
 from sb3_mattar.mattar.mattar import MATTAR
@@ -169,3 +170,46 @@ def test_max_train_s_caps_the_policys_training_and_a_resumed_run_keeps_the_cap(t
     with pytest.raises(ValueError, match="max_train_s must be a number of seconds > 0"):
         RunSpec(**{**SPEC, "max_train_s": 0})
     assert "max_train_s" not in RunSpec(**SPEC).to_dict()
+
+
+_FINETUNE_CHILD = """
+import json, sys
+from sb3_mattar.benchmark.finetune_runs import finetune_run
+from sb3_mattar.benchmark.spec import RunSpec
+finetune_run(RunSpec(**json.loads(sys.argv[1])), sys.argv[2])
+"""
+
+
+def test_killed_finetune_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
+    """Fine-tuning (the paper's 2M steps per curve) survives a kill as the source training does."""
+    spec = RunSpec(**{**SPEC, "kind": "finetune", "method": "finetune", "timesteps": 400, "finetune_steps": 3_000})
+    spec = RunSpec(**{**spec.to_dict(), "unseen": ["mattar/Spread-4-v0"], "finetune_eps": 0.3})
+    killed, reference = str(tmp_path / "killed"), str(tmp_path / "reference")
+    os.makedirs(killed)
+    env = {**os.environ, CHECKPOINT_ENV: "0.001", "OMP_NUM_THREADS": "1"}
+    env["PYTHONPATH"] = os.pathsep.join([os.getcwd(), *sys.path])
+    child = subprocess.Popen(
+        [sys.executable, "-c", _FINETUNE_CHILD, json.dumps(spec.to_dict()), killed], env=env, stderr=subprocess.PIPE
+    )
+    checkpoint = os.path.join(killed, CHECKPOINT_FILE)
+    try:
+        deadline = time.monotonic() + 300
+        while not (os.path.exists(checkpoint) and MATTAR.load_checkpoint(checkpoint).num_timesteps >= 1_000):
+            assert child.poll() is None, child.stderr.read().decode()
+            assert time.monotonic() < deadline, "the child never got 1000 steps into fine-tuning"
+            time.sleep(0.05)
+        os.kill(child.pid, signal.SIGKILL)
+    finally:
+        child.wait()
+    assert child.returncode == -signal.SIGKILL
+    assert 1_000 <= MATTAR.load_checkpoint(checkpoint).num_timesteps < spec.finetune_steps
+
+    monkeypatch.setenv(CHECKPOINT_ENV, "0.001")
+    expected = finetune_run(spec, reference)  # the uninterrupted run
+    resumed = finetune_run(spec, killed)
+    assert resumed["resumes"] == 1 and expected["resumes"] == 0
+    # the same curve, the same z and zero-shot figures (kept from before the kill), the same final policy
+    for key in ("curve", "task_rep", "zero_shot", "final"):
+        assert resumed[key] == expected[key], key
+    assert resumed["throughput"]["collect"]["env_steps"] == expected["throughput"]["collect"]["env_steps"]
+    assert not os.path.exists(checkpoint), "the checkpoint (buffers) is removed once the run's figures are computed"

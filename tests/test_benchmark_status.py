@@ -65,7 +65,7 @@ def test_status_reads_every_state_of_a_run(tmp_path):
     assert row["max_train_s"] == 600.0 and 0 <= row["checkpoint_age_s"] < 600
     assert row["stale"] == ["checkpoint.stale-20261217-101010.zip"]
     assert rows["no_task_rep_seed1"]["state"] == "not started"
-    # a run without checkpoints (fine-tuning): its own budget and its curve so far, from the progress file
+    # a run before its first checkpoint (fine-tuning): its own budget and its curve so far, from the progress file
     started = run_dir(out, by_name["no_task_rep_seed1"])
     write_json(os.path.join(started, PROGRESS_FILE), {"steps": 30_000, "total": 100_000, "curve": curve})
     row = {row["name"]: row for row in grid_status(out)["runs"]}["no_task_rep_seed1"]

@@ -144,7 +144,7 @@ class ProgressFileCallback(BaseCallback):
     :param folder: the run's folder.
     :param total: env steps this ``learn`` call will take.
     :param every: env steps between two writes.
-    :param curve: a learning curve to write beside them (a run that keeps no checkpoint, e.g. fine-tuning:
+    :param curve: a learning curve to write beside them (fine-tuning, whose checkpoint comes only every few minutes:
         ``benchmark status`` shows its last point).
     """
 
@@ -201,24 +201,6 @@ def adapt_both_objectives(model: Any, task: str, spec: RunSpec) -> tuple[dict[st
     rep = model.adapt(data, seed=spec.seed).to_dict()
     paper = model.infer_task_representation(data, seed=spec.seed, transfer_kwargs=PAPER_OBJECTIVE).to_dict()
     return rep, paper
-
-
-def learn_on(model: Any, task: str, steps: int, callback: BaseCallback) -> None:
-    """Fine-tune ``model`` on ``task`` for ``steps`` env steps, the task's z fixed (paper Section 4.2)."""
-    model.learn(steps, callback=callback, env=task)  # a task registered by adapt() keeps its z
-
-
-def register_z(model: Any, task: str, z: Sequence[float]) -> None:
-    """Register ``task`` in ``model`` with a given representation ``z`` (not a source: z stays fixed)."""
-    from sb3_mattar.common.tasks import get_layout, make_task_vec_env, task_episode_limit
-
-    vec_env = make_task_vec_env(task, n_envs=1)
-    try:
-        model.register_task(
-            task, np.asarray(z, dtype=np.float32), layout=get_layout(vec_env), episode_limit=task_episode_limit(vec_env)
-        )
-    finally:
-        vec_env.close()
 
 
 def _z_if_unknown(model: Any, task: str) -> np.ndarray | None:
@@ -379,7 +361,7 @@ def _resume_training(spec: RunSpec, path: str) -> tuple[Any, dict[str, Any]]:
     # the spec alone first: loading a checkpoint means reading its buffers, GBs at the paper's budget
     saved = dict(MATTAR.read_checkpoint_extra(path) or {})
     if saved.get("spec") != spec.to_dict():
-        _set_aside(path, saved.get("spec"), spec.to_dict())
+        set_aside_checkpoint(path, saved.get("spec"), spec.to_dict())
         return None, {}
     model = MATTAR.load_checkpoint(path, env=list(spec.sources))
     saved = dict(model.checkpoint_extra or {})
@@ -387,7 +369,7 @@ def _resume_training(spec: RunSpec, path: str) -> tuple[Any, dict[str, Any]]:
     return model, saved
 
 
-def _set_aside(path: str, old: Any, new: dict[str, Any]) -> None:
+def set_aside_checkpoint(path: str, old: Any, new: dict[str, Any]) -> None:
     """Rename a checkpoint of another spec so the new run cannot overwrite it; warn with the keys that differ."""
     stem, ext = os.path.splitext(path)
     kept = f"{stem}.stale-{time.strftime('%Y%m%d-%H%M%S')}{ext}"
@@ -417,81 +399,3 @@ def methods_to_train(rows: Sequence[str]) -> list[str]:
     return [key for key in METHODS if key in keys and key != "zero_task_rep"] + (
         ["mattar"] if "zero_task_rep" in keys and "mattar" not in keys else []
     )
-
-
-# -- fine-tuning (Section 4.2) -------------------------------------------------------------------
-
-
-def _warn_if_init_differs(model: Any, kwargs: dict[str, Any], init_from: str) -> None:
-    """A loaded model fine-tunes with the hyperparameters it was trained with, while the from-scratch runs take
-    ``kwargs``: name every scalar setting the two do not share, so the comparison's terms are not a surprise."""
-    differ = {
-        key: (getattr(model, key), value)
-        for key, value in kwargs.items()
-        if isinstance(value, int | float | str | bool) and hasattr(model, key) and getattr(model, key) != value
-    }
-    if differ:
-        listed = ", ".join(f"{key}={old!r} (from scratch: {new!r})" for key, (old, new) in sorted(differ.items()))
-        warnings.warn(
-            f"the model of {init_from} fine-tunes with its own {listed}; the from-scratch runs use the given "
-            "settings. Train the models with the same --model-kwargs (or profile) for a like-for-like comparison",
-            stacklevel=2,
-        )
-
-
-def finetune_run(spec: RunSpec, folder: str) -> dict[str, Any]:
-    """One curve of the fine-tuning comparison on the target task ``spec.unseen[0]``.
-
-    - ``finetune``: MATTAR trained on the sources (or loaded from ``spec.init_from``), adapted to
-      the target, then trained on it with its z fixed;
-    - ``scratch_no_rep``: a new policy without task representation, trained on the target only;
-    - ``scratch_rep``: a new policy with a z input, fed the fine-tuning run's z
-      (``spec.model_kwargs["task_z"]``), trained on the target only.
-
-    :return: ``{"curve": {"steps", "success": {target: [...]}}, "task_rep": ..., "timing_s": ...}``
-    """
-    if spec.kind != "finetune":
-        raise ValueError(f"finetune_run got a {spec.kind!r} run")
-    target = spec.unseen[0]
-    kwargs = dict(spec.model_kwargs)
-    task_z = kwargs.pop("task_z", None)
-    plain = RunSpec(**{**spec.to_dict(), "model_kwargs": kwargs})
-    eval_seed = spec.seed + EVAL_SEED_OFFSET
-    curve = LearningCurveCallback([target], spec.curve_every, spec.curve_episodes, eval_seed)
-    timing: dict[str, float] = {}
-    rep = None
-    start = time.perf_counter()
-    if spec.method == "finetune":
-        if spec.init_from:
-            model = load_model(os.path.join(spec.init_from, MODEL_FILE))
-            _warn_if_init_differs(model, kwargs, spec.init_from)
-        else:
-            model = new_model(spec.sources, METHODS["mattar"], plain)
-            model.learn(spec.timesteps)
-        rep = adapt(model, target, spec)
-        # where the target's decay starts: None (runs made before the option) started it as on a new task
-        model.finetune_initial_eps = model.exploration_initial_eps if spec.finetune_eps is None else spec.finetune_eps
-    elif spec.method == "scratch_no_rep":
-        model = new_model([target], METHODS["no_task_rep"], plain)
-    elif spec.method == "scratch_rep":
-        if task_z is None:
-            raise ValueError("a scratch_rep run needs the fine-tuning run's z in model_kwargs['task_z']")
-        # The sources only give the model its architecture and registry; nothing is trained on them.
-        model = new_model(spec.sources, METHODS["mattar"], plain)
-        register_z(model, target, task_z)
-        model.skip_phase1()  # z is given: no explainer for this policy
-    else:
-        raise ValueError(f"unknown fine-tuning variant {spec.method!r}: expected finetune, scratch_no_rep or scratch_rep")
-    timing["setup"] = time.perf_counter() - start
-    zero_shot = evaluate_task(model, target, spec.eval_episodes, eval_seed) if spec.method != "scratch_no_rep" else None
-
-    start, timer = time.perf_counter(), CollectionTimer(curve)
-    callbacks = CallbackList([curve, timer, ProgressFileCallback(folder, spec.finetune_steps, curve=curve)])
-    if spec.method == "scratch_no_rep":
-        model.learn(spec.finetune_steps, callback=callbacks)
-    else:
-        learn_on(model, target, spec.finetune_steps, callbacks)
-    timing["learn"] = time.perf_counter() - start - curve.eval_time_s
-    final = evaluate_task(model, target, spec.eval_episodes, eval_seed)
-    figures = {"curve": curve.to_dict(), "task_rep": rep, "zero_shot": zero_shot, "final": final, "timing_s": timing}
-    return {**figures, "throughput": collection_summary(model, timer, timing["learn"])}

@@ -90,11 +90,14 @@ def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str
     if progress is not None:
         age = _age_s(os.path.join(folder, PROGRESS_FILE), now)
         row.update(state="started", steps=progress.get("steps"), progress_age_s=age)
-        # a fine-tuning run (no checkpoint): its own budget and its curve so far
+        # a fine-tuning run: its own budget, and its curve so far (newer than its checkpoint's)
         row.update(total=progress.get("total", row["total"]), last_point=_last_point(progress.get("curve")))
     checkpoint = os.path.join(folder, CHECKPOINT_FILE)
     if os.path.exists(checkpoint):
-        row.update(state="training", checkpoint_age_s=_age_s(checkpoint, now), **_checkpoint_state(checkpoint, spec))
+        saved = _checkpoint_state(checkpoint, spec)
+        if row.get("last_point"):  # the progress file's curve is the newer
+            saved.pop("last_point", None)
+        row.update(state="training", checkpoint_age_s=_age_s(checkpoint, now), **saved)
     if row["state"] == "not started" and row["holder"]:
         row["state"] = "started"  # claimed, before its first progress file (a fine-tuning run adapting, say)
     return row

@@ -24,11 +24,12 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+from sb3_mattar.benchmark.finetune_runs import finetune_run
 from sb3_mattar.benchmark.paper import PAPER_BUDGET, PAPER_CASE_STUDY, PAPER_SOURCES, PAPER_TRANSFER, PAPER_WEIGHTS
 from sb3_mattar.benchmark.plots import plot_curves
 from sb3_mattar.benchmark.profiles import FINETUNE_VARIANTS, get_family, get_method, get_profile, task_label
 from sb3_mattar.benchmark.runner import RunFn, run_grid
-from sb3_mattar.benchmark.runs import finetune_run, methods_to_train, transfer_run
+from sb3_mattar.benchmark.runs import methods_to_train, transfer_run
 from sb3_mattar.benchmark.spec import RunSpec, git_commit, load_finished, package_versions, run_dir, write_json
 from sb3_mattar.benchmark.tables import format_mean_std, mean_std, options_line, summarise_transfer, transfer_report
 
