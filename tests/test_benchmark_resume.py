@@ -47,6 +47,34 @@ transfer_run(RunSpec(**json.loads(sys.argv[1])), sys.argv[2])
 """
 
 
+def _killed_mid_run(child_code: str, spec: RunSpec, folder: str, steps: int = 1_000) -> str:
+    """Run ``child_code`` on ``spec`` in a child process, SIGKILL it once its checkpoint is ``steps`` steps in.
+
+    :return: the checkpoint's path.
+    """
+    os.makedirs(folder)
+    # a checkpoint at every rollout start: the kill lands between two of them
+    env = {**os.environ, CHECKPOINT_ENV: "0.001", "OMP_NUM_THREADS": "1"}
+    env["PYTHONPATH"] = os.pathsep.join([os.getcwd(), *sys.path])
+    child = subprocess.Popen(
+        [sys.executable, "-c", child_code, json.dumps(spec.to_dict()), folder], env=env, stderr=subprocess.PIPE
+    )
+    checkpoint = os.path.join(folder, CHECKPOINT_FILE)
+    try:
+        # the uninterrupted reference runs after the kill: run beside the child, on a loaded machine the
+        # child could finish before the parent started watching it
+        deadline = time.monotonic() + 300
+        while not (os.path.exists(checkpoint) and MATTAR.load_checkpoint(checkpoint).num_timesteps >= steps):
+            assert child.poll() is None, child.stderr.read().decode()
+            assert time.monotonic() < deadline, f"the child never got {steps} steps into training"
+            time.sleep(0.05)
+        os.kill(child.pid, signal.SIGKILL)
+    finally:
+        child.wait()
+    assert child.returncode == -signal.SIGKILL
+    return checkpoint
+
+
 def _trained(folder) -> dict:
     with open(os.path.join(folder, TRAINED_FILE)) as f:
         return json.load(f)
@@ -55,26 +83,7 @@ def _trained(folder) -> dict:
 def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
     spec = RunSpec(**SPEC)
     killed, reference = str(tmp_path / "killed"), str(tmp_path / "reference")
-    os.makedirs(killed)
-    # a checkpoint at every rollout start: the kill below lands between two of them
-    env = {**os.environ, CHECKPOINT_ENV: "0.001", "OMP_NUM_THREADS": "1"}
-    env["PYTHONPATH"] = os.pathsep.join([os.getcwd(), *sys.path])
-    child = subprocess.Popen(
-        [sys.executable, "-c", _CHILD, json.dumps(spec.to_dict()), killed], env=env, stderr=subprocess.PIPE
-    )
-    checkpoint = os.path.join(killed, CHECKPOINT_FILE)
-    try:
-        # the uninterrupted reference runs after the kill: run beside the child, on a loaded machine the
-        # child could finish before the parent started watching it
-        deadline = time.monotonic() + 300
-        while not (os.path.exists(checkpoint) and MATTAR.load_checkpoint(checkpoint).num_timesteps >= 1_000):
-            assert child.poll() is None, child.stderr.read().decode()
-            assert time.monotonic() < deadline, "the child never got 1000 steps into training"
-            time.sleep(0.05)
-        os.kill(child.pid, signal.SIGKILL)
-    finally:
-        child.wait()
-    assert child.returncode == -signal.SIGKILL
+    checkpoint = _killed_mid_run(_CHILD, spec, killed)
     assert not os.path.exists(os.path.join(killed, TRAINED_FILE)), "killed after training: nothing to resume"
     steps_at_kill = MATTAR.load_checkpoint(checkpoint).num_timesteps
     assert 1_000 <= steps_at_kill < spec.timesteps
@@ -185,23 +194,7 @@ def test_killed_finetune_run_resumes_to_the_uninterrupted_result(tmp_path, monke
     spec = RunSpec(**{**SPEC, "kind": "finetune", "method": "finetune", "timesteps": 400, "finetune_steps": 3_000})
     spec = RunSpec(**{**spec.to_dict(), "unseen": ["mattar/Spread-4-v0"], "finetune_eps": 0.3})
     killed, reference = str(tmp_path / "killed"), str(tmp_path / "reference")
-    os.makedirs(killed)
-    env = {**os.environ, CHECKPOINT_ENV: "0.001", "OMP_NUM_THREADS": "1"}
-    env["PYTHONPATH"] = os.pathsep.join([os.getcwd(), *sys.path])
-    child = subprocess.Popen(
-        [sys.executable, "-c", _FINETUNE_CHILD, json.dumps(spec.to_dict()), killed], env=env, stderr=subprocess.PIPE
-    )
-    checkpoint = os.path.join(killed, CHECKPOINT_FILE)
-    try:
-        deadline = time.monotonic() + 300
-        while not (os.path.exists(checkpoint) and MATTAR.load_checkpoint(checkpoint).num_timesteps >= 1_000):
-            assert child.poll() is None, child.stderr.read().decode()
-            assert time.monotonic() < deadline, "the child never got 1000 steps into fine-tuning"
-            time.sleep(0.05)
-        os.kill(child.pid, signal.SIGKILL)
-    finally:
-        child.wait()
-    assert child.returncode == -signal.SIGKILL
+    checkpoint = _killed_mid_run(_FINETUNE_CHILD, spec, killed)
     assert 1_000 <= MATTAR.load_checkpoint(checkpoint).num_timesteps < spec.finetune_steps
 
     monkeypatch.setenv(CHECKPOINT_ENV, "0.001")

@@ -30,7 +30,7 @@ from sb3_mattar.benchmark.runs import (
     evaluate_task,
     load_model,
     new_model,
-    set_aside_checkpoint,
+    resume_checkpoint,
 )
 from sb3_mattar.benchmark.spec import RunSpec
 from sb3_mattar.benchmark.throughput import CollectionTimer, collection_summary
@@ -101,22 +101,6 @@ def _build(spec: RunSpec) -> tuple[Any, dict[str, Any] | None]:
     raise ValueError(f"unknown fine-tuning variant {spec.method!r}: expected finetune, scratch_no_rep or scratch_rep")
 
 
-def _resume(spec: RunSpec, path: str) -> tuple[Any, dict[str, Any]]:
-    """The model and run state of this spec's checkpoint at ``path``, else ``(None, {})`` (another spec's is set aside)."""
-    from sb3_mattar.mattar.mattar import MATTAR
-
-    if not os.path.exists(path):
-        return None, {}
-    saved = dict(MATTAR.read_checkpoint_extra(path) or {})
-    if saved.get("spec") != spec.to_dict():
-        set_aside_checkpoint(path, saved.get("spec"), spec.to_dict())
-        return None, {}
-    model = MATTAR.load_checkpoint(path, env=[spec.unseen[0]])
-    saved = dict(model.checkpoint_extra or {})
-    saved["resumes"] = int(saved["resumes"]) + 1
-    return model, saved
-
-
 def finetune_run(spec: RunSpec, folder: str) -> dict[str, Any]:
     """One curve of the fine-tuning comparison on the target task ``spec.unseen[0]``, resumable.
 
@@ -136,7 +120,7 @@ def finetune_run(spec: RunSpec, folder: str) -> dict[str, Any]:
     path = os.path.join(folder, CHECKPOINT_FILE)
     curve = LearningCurveCallback([target], spec.curve_every, spec.curve_episodes, eval_seed)
     timer = CollectionTimer(curve)
-    model, saved = _resume(spec, path)
+    model, saved = resume_checkpoint(spec, path, [target])
     if model is None:
         start = time.perf_counter()
         model, rep = _build(spec)

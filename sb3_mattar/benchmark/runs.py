@@ -303,7 +303,7 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
         spec.sources, spec.curve_every, spec.curve_episodes, spec.seed + EVAL_SEED_OFFSET, spec.stop_when_solved
     )
     timer = CollectionTimer(curve)
-    model, saved = _resume_training(spec, path)
+    model, saved = resume_checkpoint(spec, path, spec.sources)
     if model is None:
         model, saved = new_model(spec.sources, method, spec), {"elapsed_s": 0.0, "resumes": 0}
     else:
@@ -348,11 +348,13 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
     return model, trained
 
 
-def _resume_training(spec: RunSpec, path: str) -> tuple[Any, dict[str, Any]]:
+def resume_checkpoint(spec: RunSpec, path: str, tasks: Sequence[str]) -> tuple[Any, dict[str, Any]]:
     """The model and run state of the training checkpoint at ``path`` when it is this spec's, else ``(None, {})``.
 
     A checkpoint of another spec (the run's settings changed) is not resumed, and not lost either: it is
     renamed ``checkpoint.stale-<time>.zip`` beside it, with a warning that names what differs.
+
+    :param tasks: the tasks the checkpointed model trains on (its envs are built again).
     """
     from sb3_mattar.mattar.mattar import MATTAR
 
@@ -361,15 +363,15 @@ def _resume_training(spec: RunSpec, path: str) -> tuple[Any, dict[str, Any]]:
     # the spec alone first: loading a checkpoint means reading its buffers, GBs at the paper's budget
     saved = dict(MATTAR.read_checkpoint_extra(path) or {})
     if saved.get("spec") != spec.to_dict():
-        set_aside_checkpoint(path, saved.get("spec"), spec.to_dict())
+        _set_aside(path, saved.get("spec"), spec.to_dict())
         return None, {}
-    model = MATTAR.load_checkpoint(path, env=list(spec.sources))
+    model = MATTAR.load_checkpoint(path, env=list(tasks))
     saved = dict(model.checkpoint_extra or {})
     saved["resumes"] = int(saved["resumes"]) + 1
     return model, saved
 
 
-def set_aside_checkpoint(path: str, old: Any, new: dict[str, Any]) -> None:
+def _set_aside(path: str, old: Any, new: dict[str, Any]) -> None:
     """Rename a checkpoint of another spec so the new run cannot overwrite it; warn with the keys that differ."""
     stem, ext = os.path.splitext(path)
     kept = f"{stem}.stale-{time.strftime('%Y%m%d-%H%M%S')}{ext}"
