@@ -255,10 +255,10 @@ def finetune_specs(config: dict[str, Any], z_by_seed: dict[int, list[float]] | N
     init = config.get("init_from")
     if z_by_seed is None:
         specs = []
+        # the exploration option is the fine-tuned policy's alone: the from-scratch runs start at epsilon 1 either way
+        eps = config.get("finetune_eps")
         for seed in range(config["seeds"]):
             init_from = os.path.join(init, "runs", f"mattar_seed{seed}") if init else None
-            # the exploration option is the fine-tuned policy's alone: the from-scratch runs start at epsilon 1 either way
-            eps = config.get("finetune_eps")
             specs.append(_spec(config, "finetune", "finetune", seed, init_from=init_from, finetune_eps=eps))
             specs.append(_spec(config, "finetune", "scratch_no_rep", seed))
         return specs
