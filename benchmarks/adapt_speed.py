@@ -26,7 +26,7 @@ from sb3_mattar.common.vec_env import make_team_vec_env
 from sb3_mattar.mattar.explainer import RepresentationExplainer
 from sb3_mattar.mattar.phase1 import train_explainer
 from sb3_mattar.mattar.task_rep import orthonormal_representations
-from sb3_mattar.mattar.transfer import infer_task_representation
+from sb3_mattar.mattar.transfer import fit_task_weights
 from sb3_mattar.mattar.transitions import collect_random_transitions
 
 SOURCES = (2, 4, 7, 9)
@@ -62,7 +62,7 @@ def run_family(family: str, unseen: tuple[int, ...], args: argparse.Namespace, t
         new = _collect(env_id, args.adapt_steps, seed=100 + n, n_envs=args.n_envs)
         collect_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        rep = infer_task_representation(explainer, new, zs, n_updates=args.infer_updates, source_data=data, seed=args.seed)
+        rep = fit_task_weights(explainer, new, zs, n_updates=args.infer_updates, source_data=data, seed=args.seed)
         infer_s = time.perf_counter() - t0
         out["unseen"][env_id] = {
             "weights": rep.weights,

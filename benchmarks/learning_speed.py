@@ -104,11 +104,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     name = run_name(args)
     folder = os.path.join(args.runs, name)
     model, state = _start_or_resume(args, sources, folder, name)
-    # the code each session of the run used (a resumed run may pick up newer code)
+    # the code each resumed part of the run used (a resumed run may pick up newer code)
     state["commits"].append(args.commit or _commit(REPO))
     if model.use_task_rep and not model.representation_ready:
         start = time.perf_counter()
-        model.learn_task_representations()
+        model.train_explainer()
         state["phase1_wall_s"] = time.perf_counter() - start
         print(f"phase 1: {state['phase1_wall_s']:.0f} s", flush=True)
         save_checkpoint(model, folder, state)

@@ -33,7 +33,7 @@ from sb3_mattar.common.vec_env import make_team_vec_env
 from sb3_mattar.mattar.explainer import RepresentationExplainer
 from sb3_mattar.mattar.phase1 import train_explainer
 from sb3_mattar.mattar.task_rep import orthonormal_representations
-from sb3_mattar.mattar.transfer import infer_task_representation
+from sb3_mattar.mattar.transfer import fit_task_weights
 from sb3_mattar.mattar.transitions import collect_random_transitions
 
 SPREAD = [f"mattar/Spread-{n}-v0" for n in (2, 4, 7, 9)]
@@ -52,7 +52,7 @@ def make_work(reps: int) -> dict:
     return {
         "policy": lambda: policy_model.train(reps),
         "explainer": lambda: train_explainer(explainer, data, zs, n_updates=reps, seed=0),
-        "adapt": lambda: infer_task_representation(explainer, unseen, zs, n_updates=reps, lambda_loc=0.0, seed=0),
+        "adapt": lambda: fit_task_weights(explainer, unseen, zs, n_updates=reps, lambda_loc=0.0, seed=0),
     }
 
 

@@ -23,7 +23,7 @@ from sb3_mattar.common.team_env import TaskContractError, TeamEnv
 from sb3_mattar.common.validation import NonFiniteError
 from sb3_mattar.common.vec_env import make_team_vec_env
 from sb3_mattar.mattar.phase1 import train_explainer
-from sb3_mattar.mattar.transfer import infer_task_representation
+from sb3_mattar.mattar.transfer import fit_task_weights
 from sb3_mattar.mattar.transitions import collect_random_transitions
 from tests._settings import FAST
 
@@ -282,14 +282,14 @@ def test_non_finite_mu_objective_stops_inference(trained):
     sources = {TASK: trained.get_task(TASK).z}
     before = {k: v.clone() for k, v in trained.explainer.state_dict().items()}
     with pytest.raises(NonFiniteError, match=r"task-representation objective is inf at inference step 1 of task"):
-        infer_task_representation(trained.explainer, data, sources, n_updates=5)
+        fit_task_weights(trained.explainer, data, sources, n_updates=5)
     assert all(th.equal(v, trained.explainer.state_dict()[k]) for k, v in before.items())
 
 
 def test_nan_lambda_h_is_refused(trained):
     data = collect_random_transitions(make_team_vec_env("mattar/Spread-3-v0", n_envs=2), 64, seed=0)
     with pytest.raises(ValueError, match=r"lambda_h must be a finite number, got nan"):
-        infer_task_representation(trained.explainer, data, {TASK: trained.get_task(TASK).z}, lambda_h=float("nan"))
+        fit_task_weights(trained.explainer, data, {TASK: trained.get_task(TASK).z}, lambda_h=float("nan"))
 
 
 # -- 6. action masks and broken task contracts -----------------------------------------------------------

@@ -15,7 +15,7 @@ from sb3_mattar.common.utils import torch_threads
 from sb3_mattar.mattar.explainer import RepresentationExplainer, _Attention, _tokens, prediction_error
 from sb3_mattar.mattar.phase1 import ExplainerHistory, stack_batches, train_explainer
 from sb3_mattar.mattar.task_rep import TaskRepresentation, orthonormal_representations
-from sb3_mattar.mattar.transfer import infer_task_representation
+from sb3_mattar.mattar.transfer import fit_task_weights
 from sb3_mattar.mattar.transitions import TransitionData, collect_random_transitions, sample_masked_actions
 from tests._explainer_mocks import MockTargets
 
@@ -320,7 +320,7 @@ def test_infer_returns_convex_weights_and_source_errors():
     th.manual_seed(0)
     explainer = RepresentationExplainer(datasets["a"].layout, task_rep_dim=8, embed_dim=16)
     before = [p.detach().clone() for p in explainer.parameters()]
-    rep = infer_task_representation(explainer, _targets_data(3, 200, seed=2), zs, n_updates=20, source_data=datasets, seed=0)
+    rep = fit_task_weights(explainer, _targets_data(3, 200, seed=2), zs, n_updates=20, source_data=datasets, seed=0)
     assert isinstance(rep, TaskRepresentation) and rep.task_id == "targets-3"
     assert set(rep.weights) == {"a", "b"} and abs(sum(rep.weights.values()) - 1) < 1e-5
     np.testing.assert_allclose(rep.z, sum(rep.weights[k] * zs[k] for k in zs), atol=1e-5)
@@ -328,7 +328,7 @@ def test_infer_returns_convex_weights_and_source_errors():
     assert rep.source_errors["a"] == pytest.approx(prediction_error(explainer, datasets["a"], rep.z, seed=0), rel=1e-5)
     assert all(th.equal(p, q) for p, q in zip(before, explainer.parameters(), strict=True)), "theta changed"
     assert all(p.requires_grad for p in explainer.parameters()), "theta left frozen"
-    no_sources = infer_task_representation(explainer, datasets["a"], zs, n_updates=2)
+    no_sources = fit_task_weights(explainer, datasets["a"], zs, n_updates=2)
     assert no_sources.source_errors == {}
 
 
@@ -338,12 +338,12 @@ def test_locality_term_charges_each_source_with_its_own_fit():
     new = _targets_data(3, 200, seed=2)
     explainer = RepresentationExplainer(new.layout, task_rep_dim=8, embed_dim=16)
     own_fit = {k: prediction_error(explainer, new, z, seed=0) for k, z in zs.items()}
-    paper = infer_task_representation(explainer, new, zs, n_updates=1, lambda_loc=0.0, seed=0)
-    local = infer_task_representation(explainer, new, zs, n_updates=1, lambda_loc=2.0, seed=0)
+    paper = fit_task_weights(explainer, new, zs, n_updates=1, lambda_loc=0.0, seed=0)
+    local = fit_task_weights(explainer, new, zs, n_updates=1, lambda_loc=2.0, seed=0)
     # mu starts uniform: the first objective differs by lambda_loc times the mean own fit
     assert local.loss_curve[0] == pytest.approx(paper.loss_curve[0] + 2.0 * np.mean(list(own_fit.values())), rel=1e-5)
     # a dominant locality term moves the weight to the source that fits the data best on its own
-    strong = infer_task_representation(explainer, new, zs, n_updates=100, lambda_h=0.0, lambda_loc=100.0, seed=0)
+    strong = fit_task_weights(explainer, new, zs, n_updates=100, lambda_h=0.0, lambda_loc=100.0, seed=0)
     assert strong.top(1)[0][0] == min(own_fit, key=own_fit.get) and strong.top(1)[0][1] > 0.6
 
 
@@ -366,7 +366,7 @@ def _unseen_rep(explainer, zs, k: int, steps: int, n_updates: int, source_data=N
     new = collect_random_transitions(make_team_vec_env(f"mattar/Navigation-unseen-{k}-v0", n_envs=8), steps, seed=100 + k)
     # lambda_h=0.01 as in the case study: graded weights; 0.1 drives mu to (almost) one source on this task
     kwargs = {"lambda_h": 0.01, **kwargs}
-    return infer_task_representation(explainer, new, zs, n_updates=n_updates, source_data=source_data, seed=0, **kwargs)
+    return fit_task_weights(explainer, new, zs, n_updates=n_updates, source_data=source_data, seed=0, **kwargs)
 
 
 def _nearest_two(rep, k: int) -> bool:
@@ -432,7 +432,7 @@ def test_unseen_goals_weight_the_two_nearest_sources(ci_navigation):
 def test_inferring_on_a_source_recovers_it(small_navigation):
     explainer, data, zs = small_navigation
     for source in ("mattar/Navigation-2-v0", "mattar/Navigation-5-v0"):
-        rep = infer_task_representation(explainer, data[source], zs, n_updates=200, seed=0)
+        rep = fit_task_weights(explainer, data[source], zs, n_updates=200, seed=0)
         assert rep.weights[source] >= 0.8, f"{source}: mu {rep.weights}"
 
 
@@ -443,5 +443,5 @@ def test_navigation_case_study_full():
     for k in (0, 3, 6):
         _check_unseen_goal(explainer, data, zs, k=k, steps=20_000, n_updates=300)
     for source in data:
-        rep = infer_task_representation(explainer, data[source], zs, seed=0)
+        rep = fit_task_weights(explainer, data[source], zs, seed=0)
         assert rep.weights[source] >= 0.8, f"{source}: mu {rep.weights}"

@@ -259,7 +259,7 @@ def test_task_rep_options():
 
 def test_setup_representation_hook_runs_once(monkeypatch):
     calls = []
-    monkeypatch.setattr(MATTAR, "learn_task_representations", lambda self, **kwargs: calls.append(1))
+    monkeypatch.setattr(MATTAR, "train_explainer", lambda self, **kwargs: calls.append(1))
     model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **FAST)
     model.learn(50)
     model.learn(50)

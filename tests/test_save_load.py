@@ -95,20 +95,3 @@ def test_replay_buffer_round_trip(trained, tmp_path):
     assert fresh._n_updates > 0
 
 
-def test_files_saved_before_the_previous_action_input_load_without_it(tmp_path, monkeypatch):
-    """A file whose policy_kwargs lack ``last_action`` and ``agent_id_bits`` (saved before they were MATTAR's
-    defaults) loads the network it was trained with; new models get the inputs."""
-    import sb3_mattar.mattar.policies as policies
-
-    tasks = ["mattar/Spread-2-v0"]
-    monkeypatch.setattr(policies, "PIN_DEFAULTS", {})
-    old = MATTAR("PINPolicy", tasks, **{**FAST, "use_task_rep": False})
-    assert old.policy_kwargs == {} and not old.policy.agent_net.last_action
-    assert old.policy.agent_net.agent_id_bits == 0
-    old.save(tmp_path / "old.zip")
-    monkeypatch.undo()
-    new = MATTAR("PINPolicy", tasks, **{**FAST, "use_task_rep": False}).policy.agent_net
-    assert new.last_action and new.agent_id_bits == 4
-    loaded = MATTAR.load(tmp_path / "old.zip")
-    assert not loaded.policy.agent_net.last_action and loaded.policy.agent_net.agent_id_bits == 0
-    assert state_dicts_equal(old.policy.state_dict(), loaded.policy.state_dict())

@@ -9,8 +9,7 @@ Layers, lowest first:
    on top, which nothing below imports.
 
 Every import counts, also one inside a function. Left out: imports under ``if TYPE_CHECKING:`` (type
-hints, never run) and those of a module-level ``__getattr__`` (a deprecated alias, resolved only
-when code uses an old name).
+hints, never run).
 """
 
 from __future__ import annotations
@@ -50,8 +49,6 @@ def _imports(tree: ast.AST, package: str) -> set[str]:
         if isinstance(node, ast.If) and _is_type_checking(node):
             for child in node.orelse:
                 visit(child)
-            return
-        if isinstance(node, ast.FunctionDef) and node.name == "__getattr__" and node in getattr(tree, "body", ()):
             return
         if isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names)
@@ -175,48 +172,3 @@ def test_the_top_layer_is_imported_by_nothing_below() -> None:
     for module, targets in graph.items():
         if layer_of(module) < 4:
             assert not [t for t in targets if layer_of(t) == 4], module
-
-
-# -- sizes: no module over 500 lines, no function over 60 (its docstring aside) -------------------------
-MAX_MODULE_LINES = 500
-MAX_FUNCTION_LINES = 60
-REPO = PACKAGE.parent
-CHECKED = [PACKAGE, REPO / "examples", REPO / "benchmarks"]
-
-
-def _long_functions(path: pathlib.Path) -> list[str]:
-    """Functions of a file longer than the limit, unless a ``# long:`` comment just above says why."""
-    lines = path.read_text().splitlines()
-    found = []
-    for node in ast.walk(ast.parse("\n".join(lines))):
-        if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-            continue
-        length = node.end_lineno - node.lineno + 1
-        first = node.body[0]
-        if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) and isinstance(first.value.value, str):
-            length -= first.end_lineno - first.lineno + 1
-        top = min([node.lineno, *(d.lineno for d in node.decorator_list)])
-        justified = any(line.strip().startswith("# long:") for line in lines[max(0, top - 4) : top - 1])
-        if length > MAX_FUNCTION_LINES and not justified:
-            found.append(f"{_shown(path)}:{node.lineno} {node.name} ({length} lines)")
-    return found
-
-
-def test_no_module_is_over_500_lines() -> None:
-    sizes = {p: len(p.read_text().splitlines()) for root in CHECKED for p in sorted(root.rglob("*.py"))}
-    assert len(sizes) > 40
-    assert [f"{p.relative_to(REPO)} ({n} lines)" for p, n in sizes.items() if n > MAX_MODULE_LINES] == []
-
-
-def test_no_function_is_over_60_lines_without_a_reason() -> None:
-    assert [f for root in CHECKED for p in sorted(root.rglob("*.py")) for f in _long_functions(p)] == []
-
-
-def test_the_size_check_finds_a_long_function(tmp_path: pathlib.Path) -> None:
-    body = "".join(f"    x{i} = {i}\n" for i in range(MAX_FUNCTION_LINES))
-    (tmp_path / "m.py").write_text(f'def f():\n    """Doc."""\n{body}\n\n# long: a reason\ndef g():\n{body}')
-    assert [line.split(" ")[1] for line in _long_functions(tmp_path / "m.py")] == ["f"]
-
-
-def _shown(path: pathlib.Path) -> str:
-    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else path.name

@@ -80,7 +80,7 @@ def test_infer_from_data_does_not_register(trained):
 
 def test_lambda_loc_reaches_the_inference(trained):
     from sb3_mattar.common.vec_env import make_team_vec_env
-    from sb3_mattar.mattar.transfer import infer_task_representation
+    from sb3_mattar.mattar.transfer import fit_task_weights
     from sb3_mattar.mattar.transitions import collect_random_transitions
 
     data = collect_random_transitions(make_team_vec_env("mattar/Navigation-unseen-1-v0", n_envs=4), 800, seed=1)
@@ -96,7 +96,7 @@ def test_lambda_loc_reaches_the_inference(trained):
         for lambda_loc in (1.0, 0.0):
             trained.transfer_kwargs["lambda_loc"] = lambda_loc
             rep = trained.infer_task_representation(data, n_updates=20, seed=0)
-            expected = infer_task_representation(trained.explainer, data, zs, lambda_loc=lambda_loc, **kwargs)
+            expected = fit_task_weights(trained.explainer, data, zs, lambda_loc=lambda_loc, **kwargs)
             assert rep.loss_curve == pytest.approx(expected.loss_curve, rel=1e-6), lambda_loc
     finally:
         trained.transfer_kwargs["lambda_loc"] = 1.0

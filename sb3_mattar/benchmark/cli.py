@@ -204,7 +204,7 @@ def make_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="MIN",
         help="end a run's training on the sources once its policy has trained MIN minutes of wall-clock (phase 1 "
-        "and evaluations left out, resumed sessions added up): a budget at or under --timesteps that fits a session "
+        "and evaluations left out, resumed runs added up): a budget at or under --timesteps that fits the time you have "
         "(default: no cap)",
     )
     _finetune_parser(sub, details)

@@ -40,7 +40,7 @@ class RunSpec:
     :param stop_when_solved: end the training on the sources early once every source's success
         rate is at least this in two learning-curve points in a row (None: train ``timesteps``).
     :param max_train_s: end the training on the sources once the policy has trained this many seconds of
-        wall-clock (phase 1 and evaluations left out, resumed sessions added up; None: no cap).
+        wall-clock (phase 1 and evaluations left out, resumed runs added up; None: no cap).
     :param finetune_eps: finetune only, the ``finetune`` variant: the epsilon its exploration of the target
         starts at (then the model's linear decay to its final epsilon; MATTAR's ``finetune_initial_eps``). None:
         the model's ``exploration_initial_eps``, as for a task new to it (the runs made before the option).

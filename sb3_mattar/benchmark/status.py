@@ -1,6 +1,6 @@
 """Where a benchmark grid stands, read from its folder alone: ``python -m sb3_mattar.benchmark status --out DIR``.
 
-A grid at the paper's budget runs for hours and across sessions; this answers "which runs are done,
+A grid at the paper's budget runs for hours and across restarts; this answers "which runs are done,
 where is the running one, when did it last save, how is it learning" without loading a model. It
 reads only small files: ``config.json``, each run's ``result.json`` / ``trained.json`` /
 ``progress.json`` and the JSON member of its training checkpoint (never the buffers).

@@ -133,7 +133,7 @@ class TrainingClock(BaseCallback):
         self._start = (time.perf_counter(), self._eval_s())
 
     def seconds(self) -> float:
-        """Seconds of policy training so far, resumed sessions included."""
+        """Seconds of policy training so far, over every resumed part of the run."""
         if self._start is None:
             return self.spent_s
         start, eval_s = self._start

@@ -310,8 +310,7 @@ class TeamAlgorithm(BaseAlgorithm):
         SB3's fields that its loader would unpickle (``policy_class``, the spaces, ``lr_schedule``...)
         are rebuilt from the plain data saved beside them; a file with any other pickled field is
         refused (:class:`~sb3_mattar.mattar.saving.UnsafeModelFileError`, naming the fields) unless
-        ``custom_objects`` gives their values or ``allow_pickle=True`` says the file is trusted
-        (files of the first release need it: save them again to convert them). Weights are read with
+        ``custom_objects`` gives their values or ``allow_pickle=True`` says the file is trusted. Weights are read with
         ``torch.load(weights_only=True)``; the hyperparameters are validated.
 
         :param path: the model file (or a file-like object).

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
 import torch as th
@@ -27,7 +26,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_mattar.common.layout import OWN, EntityLayout
-from sb3_mattar.common.utils import moved_attribute
 from sb3_mattar.mattar.networks import module_key
 from sb3_mattar.mattar.transitions import TensorDict, TransitionData
 
@@ -427,18 +425,3 @@ def prediction_error(
         batch = data.batch(indices[start : start + batch_size], device)
         total += explainer.loss(batch, z, lambda1, lambda2, reduce=False, layout=data.layout).sum().item()
     return total / max(n, 1)
-
-
-# deprecated aliases: these names moved out of this module (the model) into one module per stage
-_MOVED = {
-    "collect_random_transitions": "sb3_mattar.mattar.transitions:collect_random_transitions",
-    "sample_masked_actions": "sb3_mattar.mattar.transitions:sample_masked_actions",
-    "ExplainerHistory": "sb3_mattar.mattar.phase1:ExplainerHistory",
-    "train_explainer": "sb3_mattar.mattar.phase1:train_explainer",
-    "stack_batches": "sb3_mattar.mattar.phase1:stack_batches",
-    "infer_task_representation": "sb3_mattar.mattar.transfer:infer_task_representation",
-}
-
-
-def __getattr__(name: str) -> Any:
-    return moved_attribute(__name__, name, _MOVED)

@@ -7,7 +7,6 @@ value is refused too; each ValueError names the knob, its allowed range and the 
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from typing import TYPE_CHECKING, Any
 
 from stable_baselines3.common.vec_env import VecEnv
@@ -44,14 +43,10 @@ class Phase1Config:
     steps: int = 50_000
     """Random-policy env steps collected per source task (the paper's 50k)."""
     updates: int = 700
-    """Explainer updates (at most, with ``patience``); each sums the loss over all sources. On Spread
-    2/4/7/9 mu on the unseen sizes settled from about 700 updates on (``benchmarks/phase1_checkpoints.py``,
-    two seeds: the top source was a nearest team size in 7/8 cases at 700, 1000 and 2000 updates, 8/8 at
-    1500, 4-5/8 from 200 to 500)."""
+    """Explainer updates (at most, with ``patience``); each sums the loss over all sources."""
     patience: int | None = None
     """With an int, stop after that many held-out measurements (every 100 updates) in a row without a 1%
-    gain on the best. None always runs ``updates``: on Spread 2/4/7/9 the held-out loss was flat after
-    100-400 updates while mu on the unseen sizes still changed (``benchmarks/phase1_checkpoints.py``)."""
+    gain on the best; None always runs ``updates`` (mu can still move while the held-out loss is flat)."""
     batch_size: int = 256
     """Transitions per source task per update."""
     learning_rate: float = 1e-3
@@ -81,45 +76,7 @@ class TransferConfig:
     """Weight of the locality term ``sum_i mu_i J(z_i)`` (0: the paper's objective)."""
 
 
-# the flat constructor names of releases up to 0.1, kept for one release with a DeprecationWarning
-DEPRECATED_NAMES = {
-    "repr_steps": ("phase1_kwargs", "steps"),
-    "repr_updates": ("phase1_kwargs", "updates"),
-    "repr_patience": ("phase1_kwargs", "patience"),
-    "repr_batch_size": ("phase1_kwargs", "batch_size"),
-    "repr_learning_rate": ("phase1_kwargs", "learning_rate"),
-    "lambda1": ("phase1_kwargs", "lambda1"),
-    "lambda2": ("phase1_kwargs", "lambda2"),
-    "adapt_updates": ("transfer_kwargs", "updates"),
-    "adapt_learning_rate": ("transfer_kwargs", "learning_rate"),
-    "lambda_h": ("transfer_kwargs", "lambda_h"),
-    "lambda_loc": ("transfer_kwargs", "lambda_loc"),
-}
 _CONFIGS = {"phase1_kwargs": Phase1Config, "transfer_kwargs": TransferConfig}
-
-
-def grouped_settings(
-    phase1_kwargs: dict[str, Any] | None, transfer_kwargs: dict[str, Any] | None, flat: dict[str, Any], owner: str
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The full ``phase1_kwargs`` and ``transfer_kwargs`` (defaults filled in), with any deprecated flat
-    keyword (``repr_steps=...``) moved into its group after a DeprecationWarning.
-
-    :raise TypeError: for a keyword that is neither a group's field nor a deprecated name.
-    """
-    groups = {"phase1_kwargs": dict(phase1_kwargs or {}), "transfer_kwargs": dict(transfer_kwargs or {})}
-    for name, value in flat.items():
-        if name not in DEPRECATED_NAMES:
-            raise TypeError(f"{owner}.__init__() got an unexpected keyword argument {name!r}")
-        group, field = DEPRECATED_NAMES[name]
-        warnings.warn(
-            f"{name}= is deprecated: pass {group}=dict({field}=...) (the flat name goes in the next release)",
-            DeprecationWarning,
-            stacklevel=3,
-        )
-        if field in groups[group]:
-            raise ValueError(f"{name}= and {group}[{field!r}] were both given: pass only {group}")
-        groups[group][field] = value
-    return full_group("phase1_kwargs", groups["phase1_kwargs"]), full_group("transfer_kwargs", groups["transfer_kwargs"])
 
 
 def full_group(group: str, values: Any) -> dict[str, Any]:
@@ -143,9 +100,8 @@ def validate_learner(model: MultiTaskValueDecomposition) -> None:
             f"buffer_size={model.buffer_size} is smaller than batch_size={model.batch_size}: a buffer could never hold "
             "a batch, so no update would ever happen; use buffer_size >= batch_size"
         )
-    batch_agents = getattr(model, "batch_agents", None)  # absent from models saved before it existed
-    if batch_agents is not None:
-        check_int(batch_agents, "batch_agents", low=1, what="agent-episodes per task per update")
+    if model.batch_agents is not None:
+        check_int(model.batch_agents, "batch_agents", low=1, what="agent-episodes per task per update")
     check_number(model.gamma, "gamma", 0.0, 1.0, what="the discount factor")
     check_int(model.target_update_interval, "target_update_interval", low=1, what="episodes between target updates")
     check_number(model.exploration_initial_eps, "exploration_initial_eps", 0.0, 1.0)
@@ -159,9 +115,8 @@ def validate_learner(model: MultiTaskValueDecomposition) -> None:
     check_choice(model.update_schedule, "update_schedule", UPDATE_SCHEDULES)
     check_choice(model.exploration_schedule, "exploration_schedule", EXPLORATION_SCHEDULES)
     check_choice(model.target_update_schedule, "target_update_schedule", TARGET_UPDATE_SCHEDULES)
-    optimizer_state = getattr(model, "optimizer_state", "shared")  # absent from models saved before it existed
-    check_choice(optimizer_state, "optimizer_state", OPTIMIZER_STATES)
-    if optimizer_state == "per_task" and model.update_schedule != "per_task":
+    check_choice(model.optimizer_state, "optimizer_state", OPTIMIZER_STATES)
+    if model.optimizer_state == "per_task" and model.update_schedule != "per_task":
         raise ValueError(
             "optimizer_state='per_task' needs update_schedule='per_task' (a summed update mixes every task's "
             f"gradient, so no task owns its moments), got update_schedule={model.update_schedule!r}"
@@ -177,7 +132,7 @@ def validate_learner(model: MultiTaskValueDecomposition) -> None:
     check_optional_dict(model.policy_kwargs, "policy_kwargs")
     check_int(model._stats_window_size, "stats_window_size", low=1, what="episodes averaged in the statistics")
     check_int(model.verbose, "verbose", low=0, high=2)
-    check_n_threads(getattr(model, "n_threads", None))
+    check_n_threads(model.n_threads)
     if model.seed is not None:
         check_int(model.seed, "seed", low=0)
 
@@ -199,6 +154,5 @@ def validate_representation(model: MATTAR) -> None:
     check_number(t["lambda_h"], "transfer_kwargs['lambda_h']", what="weight of the entropy of mu; negative spreads mu")
     check_number(t["lambda_loc"], "transfer_kwargs['lambda_loc']", low=0.0, what="weight of the locality term")
     check_optional_dict(model.explainer_kwargs, "explainer_kwargs")
-    start = getattr(model, "finetune_initial_eps", None)
-    if start is not None:
-        check_number(start, "finetune_initial_eps", 0.0, 1.0, what="or None: exploration_final_eps")
+    if model.finetune_initial_eps is not None:
+        check_number(model.finetune_initial_eps, "finetune_initial_eps", 0.0, 1.0, what="or None: exploration_final_eps")

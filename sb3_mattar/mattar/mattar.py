@@ -17,15 +17,15 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import configure_logger
 
 from sb3_mattar.common.tasks import get_layout, task_episode_limit, task_id_of
-from sb3_mattar.common.utils import moved_attribute, with_torch_threads
+from sb3_mattar.common.utils import with_torch_threads
 from sb3_mattar.common.validation import check_int, check_optional_dict
 from sb3_mattar.mattar.explainer import RepresentationExplainer
-from sb3_mattar.mattar.hyperparameters import DEPRECATED_NAMES, full_group, grouped_settings, validate_representation
+from sb3_mattar.mattar.hyperparameters import full_group, validate_representation
 from sb3_mattar.mattar.multitask import MultiTaskValueDecomposition
 from sb3_mattar.mattar.phase1 import SOURCE_ERROR_SAMPLES, Phase1Source, held_out_steps, run_phase1
 from sb3_mattar.mattar.policies import PINPolicy
 from sb3_mattar.mattar.task_rep import TaskRepresentation
-from sb3_mattar.mattar.transfer import infer_task_representation as infer_with_explainer
+from sb3_mattar.mattar.transfer import fit_task_weights
 from sb3_mattar.mattar.transitions import TransitionData, collect_random_transitions
 
 
@@ -59,8 +59,7 @@ class MATTAR(MultiTaskValueDecomposition):
         ``exploration_initial_eps``.
     :param kwargs: the learner's parameters (``learning_rate``, ``buffer_size``, ``gradient_steps``,
         ``use_task_rep``, ``task_rep_dim``, ``seed``, ``n_threads``... see
-        :class:`~sb3_mattar.mattar.multitask.MultiTaskValueDecomposition`); the flat phase-1 and transfer
-        names of version 0.1 (``repr_steps``, ``lambda_loc``...) still work, with a DeprecationWarning.
+        :class:`~sb3_mattar.mattar.multitask.MultiTaskValueDecomposition`).
     """
 
     def __init__(
@@ -75,8 +74,8 @@ class MATTAR(MultiTaskValueDecomposition):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
-        flat = {name: kwargs.pop(name) for name in list(kwargs) if name in DEPRECATED_NAMES}
-        self.phase1_kwargs, self.transfer_kwargs = grouped_settings(phase1_kwargs, transfer_kwargs, flat, "MATTAR")
+        self.phase1_kwargs = full_group("phase1_kwargs", phase1_kwargs)
+        self.transfer_kwargs = full_group("transfer_kwargs", transfer_kwargs)
         self.explainer_kwargs = dict(explainer_kwargs or {})
         self.finetune_initial_eps = finetune_initial_eps
         self.explainer: RepresentationExplainer | None = None
@@ -97,7 +96,7 @@ class MATTAR(MultiTaskValueDecomposition):
         """An adapted task fine-tunes a transferred policy: exploring it from epsilon 1 would discard that policy."""
         if task_id not in self.task_representations:
             return self.exploration_initial_eps
-        start = getattr(self, "finetune_initial_eps", None)  # absent from models saved before it existed
+        start = self.finetune_initial_eps
         return self.exploration_final_eps if start is None else start
 
     def _setup_model(self) -> None:
@@ -122,7 +121,7 @@ class MATTAR(MultiTaskValueDecomposition):
             return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if not self._custom_logger:
             self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
-        self.learn_task_representations(progress_bar=progress_bar, total_timesteps=total_timesteps)
+        self.train_explainer(progress_bar=progress_bar, total_timesteps=total_timesteps)
         self.representation_ready = True  # also when phase 1 found no source to learn from
         custom, self._custom_logger = self._custom_logger, True  # SB3 would open a second run
         try:
@@ -131,8 +130,9 @@ class MATTAR(MultiTaskValueDecomposition):
             self._custom_logger = custom
 
     @with_torch_threads
-    def learn_task_representations(self, progress_bar: bool = False, total_timesteps: int | None = None) -> None:
-        """Phase 1 now: collect random-policy steps on every source task and train the explainer.
+    def train_explainer(self, progress_bar: bool = False, total_timesteps: int | None = None) -> None:
+        """Phase 1 now: collect random-policy steps on every source task and train the representation explainer
+        (the source z's are fixed; the explainer learns what each z means).
 
         ``learn()`` calls it before its first policy step; call it yourself to time phase 1 apart.
         A held-out set of random-policy steps per source (from a fresh copy of a task given by id)
@@ -187,7 +187,7 @@ class MATTAR(MultiTaskValueDecomposition):
     ) -> TaskRepresentation:
         """Infer a task's z = sum_i mu_i z_i with the explainer frozen (paper Section 2.1), without
         registering it (see :meth:`adapt`); the objective is ``transfer_kwargs``' (see
-        :func:`~sb3_mattar.mattar.transfer.infer_task_representation`).
+        :func:`~sb3_mattar.mattar.transfer.fit_task_weights`).
 
         To compare objectives on the same samples, collect them once with
         :meth:`collect_transfer_data` and pass the data with a different ``transfer_kwargs``, e.g.
@@ -305,7 +305,7 @@ class MATTAR(MultiTaskValueDecomposition):
         source_zs = {task_id: info.z for task_id, info in self.task_registry.items() if info.is_source}
         if self.verbose >= 1:
             print(f"Transfer: inferring mu over {len(source_zs)} sources ({n_updates} steps)")
-        return infer_with_explainer(
+        return fit_task_weights(
             self.explainer,
             data,
             source_zs,
@@ -346,53 +346,3 @@ class MATTAR(MultiTaskValueDecomposition):
     def _after_load(self) -> None:
         super()._after_load()
         self._source_data = {}
-        # a file of version 0.1 holds the flat phase-1 and transfer names: move them into their groups
-        flat = {name: self.__dict__.pop(name) for name in DEPRECATED_NAMES if name in self.__dict__}
-        if flat:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", DeprecationWarning)
-                self.phase1_kwargs, self.transfer_kwargs = grouped_settings(None, None, flat, "MATTAR")
-
-
-def _deprecated_property(name: str) -> property:
-    group, field = DEPRECATED_NAMES[name]
-
-    def warn() -> None:
-        warnings.warn(f"MATTAR.{name} is deprecated: use MATTAR.{group}[{field!r}]", DeprecationWarning, stacklevel=3)
-
-    def getter(self: MATTAR) -> Any:
-        warn()
-        return getattr(self, group)[field]
-
-    def setter(self: MATTAR, value: Any) -> None:
-        warn()
-        getattr(self, group)[field] = value
-
-    return property(getter, setter, doc=f"Deprecated: ``{group}[{field!r}]``.")
-
-
-for _name in DEPRECATED_NAMES:
-    setattr(MATTAR, _name, _deprecated_property(_name))
-del _name
-
-
-def infer_task_representation(model: MATTAR, env_or_data: Any, steps: int = 50_000, **kwargs: Any) -> TaskRepresentation:
-    """Infer a task's representation with a trained MATTAR model's frozen explainer.
-
-    The functional form of :meth:`MATTAR.infer_task_representation` (which see); the task is not
-    registered in the model (use ``model.adapt`` for that).
-
-    :param model: a MATTAR model whose phase 1 has run.
-    :param env_or_data: the task (env id, TeamEnv, PettingZoo env, VecEnv) or its transition data.
-    :param steps: random-policy env steps to collect when given an env.
-    :param kwargs: ``seed``, ``n_updates``, ``progress_bar``.
-    """
-    return model.infer_task_representation(env_or_data, steps=steps, **kwargs)
-
-
-# deprecated aliases: TaskInfo and TaskRunner moved out of this module
-_MOVED = {"TaskInfo": "sb3_mattar.mattar.task_registry:TaskInfo", "TaskRunner": "sb3_mattar.mattar.rollout:TaskRunner"}
-
-
-def __getattr__(name: str) -> Any:
-    return moved_attribute(__name__, name, _MOVED)

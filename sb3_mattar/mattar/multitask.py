@@ -3,33 +3,38 @@
 The learner under :class:`~sb3_mattar.MATTAR` (docs/design.md): every training task has its own
 VecEnv, episode buffer and representation z (a :class:`~sb3_mattar.mattar.task_registry.TaskInfo`);
 tasks are visited round-robin, one rollout of ``n_envs`` episodes at a time
-(:mod:`~sb3_mattar.mattar.rollout`), each followed by double-Q TD updates
-(:mod:`~sb3_mattar.mattar.losses`). How z is *learned* is MATTAR's part; here z is given.
+(:meth:`MultiTaskValueDecomposition.collect_rollout`), each followed by double-Q TD updates
+(:meth:`MultiTaskValueDecomposition.train`, :func:`~sb3_mattar.mattar.losses.team_td_loss`).
+How z is *learned* is MATTAR's part; here z is given.
 """
 
 from __future__ import annotations
 
+import sys
+import time
 from collections.abc import Sequence
 from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, RolloutReturn, Schedule
+from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout
 from sb3_mattar.common.tasks import get_layout, task_episode_limit, task_id_of
 from sb3_mattar.common.team_env import TaskContractError
 from sb3_mattar.common.utils import with_torch_threads
-from sb3_mattar.common.validation import NonFiniteError, check_int
+from sb3_mattar.common.validation import NonFiniteError, check_int, check_mask, mask_values_ok
 from sb3_mattar.mattar.base import TeamAlgorithm
 from sb3_mattar.mattar.buffers import EpisodeBatch, EpisodeBuffer, concat_batches, warn_if_buffers_exceed_memory
 from sb3_mattar.mattar.hyperparameters import validate_learner
 from sb3_mattar.mattar.losses import check_update, team_td_loss
 from sb3_mattar.mattar.optimizers import TaskOptimizers
-from sb3_mattar.mattar.policies import PINPolicy, with_pin_defaults
+from sb3_mattar.mattar.policies import PINPolicy
 from sb3_mattar.mattar.resumable import Resumable
-from sb3_mattar.mattar.rollout import TaskRunner, collect_rollout, group_by_layout, log_rollouts
+from sb3_mattar.mattar.rollout import TaskRunner, group_by_layout, store_step
 from sb3_mattar.mattar.task_registry import source_representation
 
 SelfLearner = TypeVar("SelfLearner", bound="MultiTaskValueDecomposition")
@@ -83,7 +88,6 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
     ``verbose``, ``seed``, ``device``, ``n_threads``) are those of :class:`~sb3_mattar.mattar.base.TeamAlgorithm`.
     """
 
-    # long: one line per hyperparameter, as SB3's constructors; the body only stores them and sets up the tasks
     def __init__(
         self,
         policy: str | type[PINPolicy],
@@ -132,7 +136,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
             obs_dtype,
             vec_env_cls,
             env_kwargs,
-            with_pin_defaults(policy, policy_kwargs),
+            policy_kwargs,
             stats_window_size,
             tensorboard_log,
             verbose,
@@ -316,7 +320,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         try:
             while self.num_timesteps < total_timesteps:
                 runner = runners[self._rollout_index % len(runners)]
-                rollout = collect_rollout(self, runner, callback)
+                rollout = self.collect_rollout(runner, callback)
                 if not rollout.continue_training:
                     break
                 # counted once complete: at a rollout start every counter describes finished work (checkpoints)
@@ -337,6 +341,52 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
             raise
         callback.on_training_end()
         return self
+
+    def collect_rollout(self, runner: TaskRunner, callback: BaseCallback) -> RolloutReturn:
+        """Step one task's VecEnv until ``n_envs`` episodes end, storing the steps in its buffer.
+
+        Counts ``num_timesteps`` per step (callbacks read it) and calls ``callback.on_step`` after every
+        vectorised step; ``continue_training`` is False when a callback stopped training.
+
+        :param runner: the task to collect from.
+        :param callback: SB3 callback(s).
+        :return: SB3's ``RolloutReturn`` (env steps, finished episodes, whether to go on).
+        """
+        vec_env, buffer, layout = runner.vec_env, runner.buffer, runner.info.layout
+        n_envs, n_agents = vec_env.num_envs, layout.n_agents
+        z = self._z_tensor(self.task_z(runner.info.task_id), n_envs)
+        self.policy.set_training_mode(False)
+        callback.on_rollout_start()
+        finished, steps = 0, 0
+        while finished < n_envs:
+            obs = runner.last_obs
+            self.exploration_rate = self._epsilon(runner)
+            actions, runner.hidden = self.policy.act(
+                *self.policy.obs_to_tensors(obs, self.device), layout, z, runner.hidden, self.exploration_rate, self._rng
+            )
+            new_obs, rewards, dones, infos = vec_env.step(actions)
+            if runner.check_masks and not mask_values_ok(new_obs["action_mask"]):
+                check_mask(new_obs["action_mask"], f"task {runner.info.task_id!r}: action_mask", exc=TaskContractError)
+            self.num_timesteps += n_envs
+            runner.n_steps += n_envs
+            steps += 1
+            done_idx = np.flatnonzero(dones)
+            store_step(buffer, actions, rewards, new_obs, infos, done_idx)
+            if done_idx.size:
+                # a finished copy starts its next episode with a zero GRU state
+                runner.hidden.view(1, n_envs, n_agents, -1)[:, done_idx] = 0.0
+                finished += done_idx.size
+                self._episode_num += done_idx.size
+                runner.record_episodes(infos, done_idx)
+            self._update_info_buffer(infos, dones)
+            runner.last_obs = new_obs
+            self._last_obs = new_obs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                callback.on_rollout_end()
+                return RolloutReturn(steps * n_envs, finished, continue_training=False)
+        callback.on_rollout_end()
+        return RolloutReturn(steps * n_envs, finished, continue_training=True)
 
     def _start_episodes(self, force: bool, first_obs: dict[str, np.ndarray] | None = None) -> None:
         """New episodes on every task that has none running (all of them with ``force``)."""
@@ -446,7 +496,28 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
 
     def dump_logs(self) -> None:
         """Write the rollout statistics (overall and per task) and the time figures."""
-        log_rollouts(self, self._runners)
+        runners = self._runners
+
+        def record_mean(key: str, values: list[float]) -> None:
+            if values:
+                self.logger.record(key, safe_mean(values))
+
+        elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
+        record_mean("rollout/ep_rew_mean", [r for runner in runners.values() for r in runner.ep_rewards])
+        if self.ep_info_buffer:
+            self.logger.record("rollout/ep_len_mean", safe_mean([ep["l"] for ep in self.ep_info_buffer]))
+        record_mean("rollout/success_rate", [s for runner in runners.values() for s in runner.ep_successes])
+        if len(runners) > 1:
+            for task_id, runner in runners.items():
+                short = task_id.split("/")[-1]
+                record_mean(f"rollout/ep_rew_mean_{short}", list(runner.ep_rewards))
+                record_mean(f"rollout/success_rate_{short}", list(runner.ep_successes))
+        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
+        self.logger.record("train/epsilon", self.exploration_rate)
+        self.logger.record("time/fps", int((self.num_timesteps - self._num_timesteps_at_start) / elapsed))
+        self.logger.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(step=self.num_timesteps)
 
     def set_env(self, env: Any, force_reset: bool = True) -> None:
         """Train on ``env`` (one task or a list) from now on; registered task ids keep their z.

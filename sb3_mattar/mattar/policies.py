@@ -20,17 +20,6 @@ from sb3_mattar.common.layout import EntityLayout
 from sb3_mattar.mattar.networks import MASKED_LOGIT, AgentNetwork, AttentionMixer
 from sb3_mattar.mattar.transitions import sample_masked_actions
 
-# What MATTAR passes to PINPolicy unless ``policy_kwargs`` say otherwise. The class defaults stay
-# those of the first release, so that its saved models (whose policy_kwargs lack these keys) load
-# with the networks they were trained with.
-PIN_DEFAULTS: dict[str, Any] = {"last_action": True, "agent_id_bits": 4}
-
-
-def with_pin_defaults(policy: str | type, policy_kwargs: dict[str, Any] | None) -> dict[str, Any] | None:
-    """``policy_kwargs`` with :data:`PIN_DEFAULTS` under them when ``policy`` is PINPolicy (or a subclass)."""
-    is_pin = policy == "PINPolicy" or (isinstance(policy, type) and issubclass(policy, PINPolicy))
-    return {**PIN_DEFAULTS, **(policy_kwargs or {})} if is_pin else policy_kwargs
-
 
 class PINPolicy(BasePolicy):
     """MATTAR's population-invariant network: agent network + attention QMIX mixer, with target copies.
@@ -71,8 +60,8 @@ class PINPolicy(BasePolicy):
         hypernet_dim: int = 64,
         attn_dim: int = 64,
         n_heads: int = 1,
-        agent_id_bits: int = 0,
-        last_action: bool = False,
+        agent_id_bits: int = 4,
+        last_action: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:

@@ -55,7 +55,7 @@ if TYPE_CHECKING:
     from sb3_mattar.mattar.multitask import MultiTaskValueDecomposition as MATTAR
 
 PLAIN_KEY = "mattar"
-# 1: the first release (task_registry and model_layout pickled); 2: plain data throughout
+# the version of this package's plain-data layout in a model file; a file of another version is refused
 SAVE_FORMAT = 2
 # this package's fields that are not JSON values as attributes: saved through their plain forms
 ENCODED_FIELDS = ("task_registry", "model_layout", "vec_env_cls", "env_kwargs", "explainer_kwargs")

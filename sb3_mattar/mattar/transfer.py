@@ -19,7 +19,7 @@ from sb3_mattar.mattar.task_rep import TaskRepresentation
 from sb3_mattar.mattar.transitions import TransitionData, _progress
 
 
-def infer_task_representation(
+def fit_task_weights(
     explainer: RepresentationExplainer,
     data: TransitionData,
     source_zs: Mapping[str, np.ndarray],
@@ -52,21 +52,13 @@ def infer_task_representation(
     The uniform start is a stationary point of H, so the prediction loss breaks the tie.
 
     Locality term (``lambda_loc``, not in the paper; ``lambda_loc=0`` is the paper's objective):
-    the explainer is affine in z, so ``z(mu)`` generates a blend of the sources' forward models,
-    and on Navigation blends of *distant* sources fit the data as well as near ones or better
-    (mostly through the reward error): with ``lambda_loc=0``, inferring on source 4 itself gave
-    mu = 0.49 on source 3 and 0.50 on source 5, and unseen goal 3 = (12, 10) got 0.8 on (12, 12)
-    and 0.2 on (12, 2), a better fit than 0.6 / 0.4 on the two nearest goals (12, 12) / (12, 7).
-    The term charges each source's weight with that source's own loss on the new data, so a
-    mixture must be made of sources that each explain the data; with ``lambda_loc=1`` the
-    objective is the blend's loss plus the expected loss of a source drawn from mu. It is linear
-    in mu (it prefers the best single source) and the blend's loss grades the weights between the
-    good sources. Both terms are prediction losses on the same data, so ``lambda_loc`` has no units
-    and keeps its meaning across task families and loss scales (unlike ``lambda_h``).
-
-    On the Navigation case study, ``lambda_loc=1`` puts mu on the two goals nearest the unseen one
-    and keeps mu on a source when inferring on that source itself, where the paper's objective does
-    not (the measurements are in docs/results.md).
+    the explainer is affine in z, so ``z(mu)`` generates a blend of the sources' forward models, and a
+    blend of distant sources can fit the new data as well as the nearest ones. The term charges each
+    source's weight with that source's own loss on the new data, so a mixture is made of sources that
+    each explain the data. It is linear in mu (it prefers the best single source); the blend's loss grades
+    the weights between the good sources. Both terms are prediction losses on the same data, so
+    ``lambda_loc`` has no units and keeps its meaning across task families. Its effect on mu is measured
+    in docs/results.md (Table 6 and the case study).
 
     :param explainer: the trained explainer (left unchanged).
     :param data: random-policy transitions of the new task.
