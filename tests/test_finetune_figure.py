@@ -1,4 +1,4 @@
-"""benchmarks/finetune_figure.py: one panel per fine-tuning grid, from a grid folder or its committed copies."""
+"""``python -m sb3_mattar.benchmark figure``: one panel per fine-tuning grid, from a grid folder or its committed copies."""
 
 from __future__ import annotations
 
@@ -8,19 +8,15 @@ import shutil
 
 import numpy as np
 import pytest
-from _scripts import benchmark_script
 from test_benchmark import fake_finetune_run
 
 from sb3_mattar.benchmark import resolve_config
+from sb3_mattar.benchmark.cli import main
+from sb3_mattar.benchmark.plots import finetune_panel
 from sb3_mattar.benchmark.suite import finetune_benchmark
 
 
-def _module():
-    return benchmark_script("finetune_figure")
-
-
 def test_a_panel_per_grid_from_either_layout_and_the_last_point_is_the_seed_mean(tmp_path, capsys):
-    figure = _module()
     grid = str(tmp_path / "grid")
     config = {**resolve_config("spread", "tiny", seeds=2, command="test"), "init_from": None}
     data = finetune_benchmark(grid, config, run_fn=fake_finetune_run, progress=False)
@@ -30,7 +26,7 @@ def test_a_panel_per_grid_from_either_layout_and_the_last_point_is_the_seed_mean
         shutil.copy(path, copies / f"{os.path.basename(os.path.dirname(path))}_result.json")
 
     out = str(tmp_path / "figure4.png")
-    figure.main([grid, str(copies), "--out", out])
+    main(["figure", grid, str(copies), "--out", out])
     assert os.path.getsize(out) > 1000
     lines = capsys.readouterr().out.splitlines()
     rows = [line for line in lines if "|" in line]
@@ -45,21 +41,19 @@ def test_a_panel_per_grid_from_either_layout_and_the_last_point_is_the_seed_mean
 
 
 def test_a_folder_without_finished_runs_is_a_message(tmp_path):
-    figure = _module()
     with pytest.raises(SystemExit):
-        figure.main([str(tmp_path), "--out", str(tmp_path / "x.png")])
+        main(["figure", str(tmp_path), "--out", str(tmp_path / "x.png")])
     with pytest.raises(SystemExit):  # a title per folder or none
-        figure.main([str(tmp_path), str(tmp_path), "--titles", "one", "--out", str(tmp_path / "x.png")])
+        main(["figure", str(tmp_path), str(tmp_path), "--titles", "one", "--out", str(tmp_path / "x.png")])
     assert not os.path.exists(tmp_path / "x.png")
 
 
 def test_grids_joined_by_a_plus_share_one_panel_and_their_common_runs_are_drawn_once(tmp_path, capsys):
-    figure = _module()
     config = {**resolve_config("spread", "tiny", seeds=2, command="test"), "init_from": None}
     first, second = str(tmp_path / "eps_initial"), str(tmp_path / "eps_005")
     finetune_benchmark(first, config, run_fn=fake_finetune_run, progress=False)
     finetune_benchmark(second, {**config, "finetune_eps": 0.05}, run_fn=fake_finetune_run, progress=False)
-    title, curves, _ = figure.panel(f"{first}+{second}")
+    title, curves, _ = finetune_panel(f"{first}+{second}")
     assert list(curves) == [
         "MATTAR fine-tuning (initial epsilon)",
         "Learn from scratch w/o repr.",
@@ -68,9 +62,9 @@ def test_grids_joined_by_a_plus_share_one_panel_and_their_common_runs_are_drawn_
     ]
     assert all(len(seeds) == 2 for seeds in curves.values())  # the from-scratch runs of both grids, once
     out = str(tmp_path / "joined.png")
-    figure.main([f"{first}+{second}", "--out", out])
+    main(["figure", f"{first}+{second}", "--out", out])
     assert os.path.getsize(out) > 1000 and len([line for line in capsys.readouterr().out.splitlines() if "|" in line]) == 4
     other = str(tmp_path / "other_target")
     finetune_benchmark(other, {**config, "unseen": ["mattar/Spread-5-v0"]}, run_fn=fake_finetune_run, progress=False)
     with pytest.raises(ValueError, match="different targets"):
-        figure.panel(f"{first}+{other}")
+        finetune_panel(f"{first}+{other}")

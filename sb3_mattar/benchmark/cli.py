@@ -175,7 +175,8 @@ def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m sb3_mattar.benchmark",
         description="The paper's experiments: transfer (Tables 1, 3-6: zero-shot transfer of MATTAR and its ablations, mu), "
-        "finetune (Figure 4), report (rebuild an output folder's tables). `transfer --help` shows each option's default.",
+        "finetune (Figure 4), figure (Figure 4 from several fine-tuning grids), report (rebuild an output folder's "
+        "tables), status. `transfer --help` shows each option's default.",
         epilog=profiles_help(),
         formatter_class=_HelpFormatter,
     )
@@ -219,6 +220,17 @@ def make_parser() -> argparse.ArgumentParser:
     )
     status.add_argument("--out", required=True, help="output folder of a transfer or finetune benchmark")
     status.add_argument("--json", action="store_true", help="print the status as JSON")
+    figure = sub.add_parser(
+        "figure",
+        help="the paper's Figure 4: fine-tuning curves of several targets, one panel per grid, in one PNG",
+        description="One panel per fine-tuning grid folder (GRID_A+GRID_B joins the grids of one target, e.g. two "
+        "--finetune-eps): MATTAR fine-tuning and learning from scratch with and without z, mean over seeds, shaded "
+        "between the worst and best seed. Prints each variant's mean at the first and last curve point.",
+    )
+    figure.add_argument("folders", nargs="+", help="fine-tuning grid folders (or their committed *_result.json copies)")
+    figure.add_argument("--out", required=True, help="PNG file to write")
+    figure.add_argument("--metric", choices=("success", "return"), default="success")
+    figure.add_argument("--titles", nargs="+", help="one title per folder (default: each grid's target)")
     return parser
 
 
@@ -243,6 +255,11 @@ def _run(args: argparse.Namespace) -> int:
 
         status = grid_status(args.out)
         print(json.dumps(status, indent=1) if args.json else format_status(status))
+        return 0
+    if args.command == "figure":
+        from sb3_mattar.benchmark.plots import finetune_figure
+
+        finetune_figure(args.folders, args.out, args.metric, args.titles)
         return 0
     if args.command == "report":
         rebuild_report(args.out)

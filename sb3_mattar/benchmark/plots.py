@@ -1,7 +1,13 @@
-"""Learning-curve figures: success rate (or return) against env steps, mean over seeds, seeds shaded (min-max)."""
+"""Learning-curve figures: success rate (or return) against env steps, mean over seeds, seeds shaded (min-max).
+
+Also the paper's Figure 4 analogue (``python -m sb3_mattar.benchmark figure``): the fine-tuning curves of several
+targets, one panel per fine-tuning grid (``GRID_A+GRID_B`` joins the grids of one target in one panel).
+"""
 
 from __future__ import annotations
 
+import glob
+import json
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -12,6 +18,8 @@ matplotlib.use("Agg")  # files only; never needs a display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
+
+from sb3_mattar.benchmark.profiles import FINETUNE_VARIANTS  # noqa: E402
 
 
 def _points(curve: dict[str, Any], task: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
@@ -137,3 +145,91 @@ def plot_panels(
         return None
     fig.legend(list(legend.values()), list(legend), loc="lower center", ncol=3 if wide else 1, fontsize=8)
     return _save(fig, path, rect=(0, 0.1 if wide else 0.2, 1, 1))  # room below the panels for the legend
+
+
+# -- the fine-tuning figure (Figure 4) -------------------------------------------------------------------
+def finished_runs(folder: str) -> list[dict[str, Any]]:
+    """A fine-tuning grid folder's finished results, or the committed copies of them."""
+    paths = sorted(glob.glob(os.path.join(folder, "runs", "*", "result.json")))
+    paths = paths or sorted(glob.glob(os.path.join(folder, "*_result.json")))
+    runs = []
+    for path in paths:
+        with open(path) as f:
+            result = json.load(f)
+        if result.get("complete") and result["spec"]["method"] in FINETUNE_VARIANTS:
+            runs.append(result)
+    return runs
+
+
+def _exploration(eps: float | None) -> str:
+    return "initial epsilon" if eps is None else f"epsilon {eps:g}"
+
+
+def finetune_panel(folders: str) -> tuple[str, dict[str, list[dict[str, Any]]], str]:
+    """``(title, variant label -> seeds' curves, target)`` of one grid, or of the ``+``-joined grids of one target.
+
+    :raises ValueError: if a folder holds no finished fine-tuning run, or the grids have different targets.
+    """
+    runs: dict[tuple[str, int, float | None], dict[str, Any]] = {}
+    targets = set()
+    for folder in folders.split("+"):
+        found = finished_runs(folder)
+        if not found:
+            raise ValueError(f"{folder!r} holds no finished fine-tuning run (runs/*/result.json or *_result.json)")
+        for run in found:
+            spec = run["spec"]
+            runs.setdefault((spec["method"], spec["seed"], spec.get("finetune_eps")), run)
+            targets.add(spec["unseen"][0])
+    if len(targets) > 1:
+        raise ValueError(f"{folders!r} joins grids of different targets: {sorted(targets)}")
+    target = targets.pop()
+    start_eps = sorted({eps for method, _, eps in runs if method == "finetune"}, key=lambda e: -1.0 if e is None else e)
+    lines = [(key, eps) for key in FINETUNE_VARIANTS for eps in (start_eps if key == "finetune" else [None])]
+    # the first fine-tuning curve keeps its place (and colour) as in a one-grid panel; the others come last
+    lines = lines[:1] + lines[len(start_eps) :] + lines[1 : len(start_eps)]
+    curves: dict[str, list[dict[str, Any]]] = {}
+    for key, eps in lines:
+        found = [r["figures"]["curve"] for (m, _, e), r in runs.items() if m == key and (key != "finetune" or e == eps)]
+        if found:
+            label = FINETUNE_VARIANTS[key]
+            curves[f"{label} ({_exploration(eps)})" if key == "finetune" and len(start_eps) > 1 else label] = found
+    return target.split("/")[-1].removesuffix("-v0"), curves, target
+
+
+def figure_summary(panels: list[tuple[str, dict[str, list[dict[str, Any]]], str]], metric: str) -> list[str]:
+    """One line per panel and variant: seeds, the seed-mean at the first and last curve point, and its maximum."""
+    lines = []
+    for title, curves, target in panels:
+        for label, seeds in curves.items():
+            aligned = aligned_curves(seeds, target, metric)
+            if aligned is None:
+                continue
+            steps, values = aligned
+            mean = values.mean(axis=0)
+            lines.append(
+                f"{title:>12} | {label:<30} | {len(values)} seed(s) | @{int(steps[0]):>6}: {mean[0]:.2f}"
+                f" | @{int(steps[-1]):>6}: {mean[-1]:.2f} | max {np.max(mean):.2f}"
+            )
+    return lines
+
+
+def finetune_figure(folders: Sequence[str], out: str, metric: str = "success", titles: Sequence[str] | None = None) -> str:
+    """Draw one panel per fine-tuning grid (``+``-joined grids share a panel) into ``out`` and print the summary.
+
+    :param folders: fine-tuning grid folders (``runs/*/result.json``) or their committed copies (``*_result.json``).
+    :param out: PNG file to write.
+    :param metric: ``"success"`` or ``"return"``.
+    :param titles: one title per folder (default: each grid's target).
+    :return: ``out``.
+    :raises ValueError: for a folder without finished runs, a title count that does not match, or nothing to draw.
+    """
+    if titles and len(titles) != len(folders):
+        raise ValueError(f"--titles gives {len(titles)} titles for {len(folders)} folders")
+    panels = [finetune_panel(folder) for folder in folders]
+    if titles:
+        panels = [(title, curves, target) for title, (_, curves, target) in zip(titles, panels, strict=True)]
+    print("\n".join(figure_summary(panels, metric)))
+    if plot_panels(panels, out, metric) is None:
+        raise ValueError("no curve to draw in any folder")
+    print(f"wrote {out}")
+    return out
