@@ -101,6 +101,35 @@ def test_update_schedules_sample_the_right_buffers(schedule, monkeypatch):
         assert all(set(c) == set(model.training_task_ids) for c in calls)
 
 
+@pytest.mark.parametrize("schedule", ["per_task", "summed"])
+def test_a_budget_per_task_stops_each_task_at_its_own_steps(schedule):
+    """Spread-2's episodes are short, Spread-3's long: with a budget per task each stops at its own count,
+    the other goes on, and a finished task's buffer feeds no more updates (also under the summed schedule)."""
+    tasks = ["mattar/Spread-2-v0", "mattar/Spread-3-v0"]
+    model = MATTAR("PINPolicy", tasks, update_schedule=schedule, use_task_rep=False, **FAST)
+    budget = 300
+    model.learn(10_000, timesteps_per_task=budget)
+    steps, updates = model.task_timesteps, model.task_updates
+    assert set(steps) == set(updates) == set(tasks)
+    # a rollout finishes its n_envs episodes, so a task ends within one rollout past its budget
+    limits = {task: model.get_task(task).episode_limit for task in tasks}
+    for task in tasks:
+        assert budget <= steps[task] < budget + FAST["n_envs"] * limits[task]
+    assert model.num_timesteps == sum(steps.values()) < 10_000
+    assert all(n > 0 for n in updates.values()) and model._n_updates >= max(updates.values())
+    if schedule == "summed":  # Spread-3's long episodes use up its budget first; then Spread-2 learns alone
+        assert updates["mattar/Spread-2-v0"] > updates["mattar/Spread-3-v0"]
+    # learning again with the same budget: every task has it, nothing is collected or updated
+    before = (dict(model.task_timesteps), dict(model.task_updates), model._n_updates)
+    model.learn(10_000, timesteps_per_task=budget, reset_num_timesteps=False)
+    assert (model.task_timesteps, model.task_updates, model._n_updates) == before
+    # the budget counts across calls: a larger one goes on from where the tasks are
+    model.learn(10_000, timesteps_per_task=budget + 200, reset_num_timesteps=False)
+    assert all(model.task_timesteps[task] >= budget + 200 for task in tasks)
+    with pytest.raises(ValueError, match="timesteps_per_task"):
+        model.learn(100, timesteps_per_task=0)
+
+
 @pytest.mark.parametrize("schedule", ["per_task", "global"])
 def test_exploration_anneals_per_task_or_over_all_steps(schedule):
     model = MATTAR(

@@ -218,7 +218,7 @@ PROFILES: dict[str, Profile] = {
                 "phase1_kwargs": {"steps": 5_000, "updates": 300, "batch_size": 64},
             },
             # epsilon anneals over each task's own steps: a fifth of a task's share (Spread 5k, Navigation
-            # 2.5k). The 20k of before left epsilon near 0.4 on eight Navigation goals (12.5k steps each).
+            # 2.5k); a fixed 20k would leave epsilon near 0.4 on eight Navigation goals (12.5k steps each).
             exploration_fraction=0.2,
             family_kwargs={"spread": SPREAD_KWARGS},
             note=(
@@ -248,7 +248,7 @@ PROFILES: dict[str, Profile] = {
                 "spread": SPREAD_KWARGS,
                 # SMAX episodes are large (1.4 MB per 10m_vs_11m episode as float32): the authors' 5000 episodes
                 # per source would hold ~15 GB on the marine sources; float16 storage halves it, so two runs
-                # fit 24 GB (observations and states are unit features, see benchmarks/smax_float16.py)
+                # fit 24 GB (observations and states are unit-scale features, exact enough in float16)
                 "smax-marines": {"obs_dtype": "float16"},
                 "smax-sz": {"obs_dtype": "float16"},
             },

@@ -164,6 +164,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         self._gradient_step_debt = 0.0
         self._rollout_index = 0
         self._runners: dict[str, TaskRunner] = {}
+        self._timesteps_per_task: int | None = None  # learn()'s budget of each task, while it runs
         # what save_checkpoint(extra=...) stored, after load_checkpoint
         self.checkpoint_extra: dict[str, Any] | None = None
         self._validate_hyperparameters()
@@ -289,8 +290,14 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
         env: Any = None,
+        timesteps_per_task: int | None = None,
     ) -> SelfLearner:
         """Train the policy on the training tasks for ``total_timesteps`` env steps (over all tasks).
+
+        With ``timesteps_per_task`` each task also has a budget of its own, as in the authors' multi-task loop
+        (2M env steps per source task in the paper): a task stops collecting and learning once its own step
+        count (:attr:`task_timesteps`, counted since it became a training task, across resumes) reaches it,
+        while the others go on; training ends when every task has its budget or ``total_timesteps`` is reached.
 
         On a KeyboardInterrupt the running episodes are dropped, the model is left consistent (it
         can be saved and trained further) and the interrupt is re-raised.
@@ -303,8 +310,11 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         :param progress_bar: show SB3's progress bar.
         :param env: train on these tasks from now on (see :meth:`set_env`; e.g. fine-tuning an adapted
             task with its z fixed).
+        :param timesteps_per_task: env steps each training task collects in all (None: no budget per task).
         """
         check_int(total_timesteps, "total_timesteps", low=0, what="env steps to collect")
+        if timesteps_per_task is not None:
+            check_int(timesteps_per_task, "timesteps_per_task", low=1, what="env steps of each training task")
         if env is not None:
             self.set_env(env)
         if not self._runners:
@@ -317,9 +327,12 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         self._start_episodes(force=reset_num_timesteps, first_obs=None if self._last_obs is last_obs else self._last_obs)
         callback.on_training_start(locals(), globals())
         runners = list(self._runners.values())
+        self._timesteps_per_task = timesteps_per_task
         try:
             while self.num_timesteps < total_timesteps:
-                runner = runners[self._rollout_index % len(runners)]
+                runner = self._next_runner(runners)
+                if runner is None:  # every task has collected its own budget
+                    break
                 rollout = self.collect_rollout(runner, callback)
                 if not rollout.continue_training:
                     break
@@ -328,6 +341,9 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
                 # SB3's remaining progress (1 -> 0) drives the learning-rate schedule; a rollout ends past
                 # total_timesteps (it finishes its episodes), so clamp: a negative rate would ascend
                 self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+                if timesteps_per_task is not None:  # the tighter of the two budgets sets the pace
+                    done = sum(min(r.n_steps, timesteps_per_task) for r in runners) / (timesteps_per_task * len(runners))
+                    self._current_progress_remaining = min(self._current_progress_remaining, 1.0 - done)
                 self._current_progress_remaining = max(0.0, self._current_progress_remaining)
                 self._after_episodes(rollout.n_episodes, runner)
                 if log_interval and self._rollout_index % log_interval == 0:
@@ -339,8 +355,33 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
             self._last_obs = None
             callback.on_training_end()
             raise
+        finally:
+            self._timesteps_per_task = None
         callback.on_training_end()
         return self
+
+    def _next_runner(self, runners: list[TaskRunner]) -> TaskRunner | None:
+        """The next task of the round-robin that still has steps of its budget left (None: none has)."""
+        for _ in range(len(runners)):
+            runner = runners[self._rollout_index % len(runners)]
+            if not self._has_budget(runner):
+                self._rollout_index += 1  # its turn passes to the next task
+                continue
+            return runner
+        return None
+
+    def _has_budget(self, runner: TaskRunner) -> bool:
+        return self._timesteps_per_task is None or runner.n_steps < self._timesteps_per_task
+
+    @property
+    def task_timesteps(self) -> dict[str, int]:
+        """Env steps each training task has collected since it became one (its epsilon and its budget count them)."""
+        return {task_id: runner.n_steps for task_id, runner in self._runners.items()}
+
+    @property
+    def task_updates(self) -> dict[str, int]:
+        """Gradient updates each training task's batches took part in."""
+        return {task_id: runner.n_updates for task_id, runner in self._runners.items()}
 
     def collect_rollout(self, runner: TaskRunner, callback: BaseCallback) -> RolloutReturn:
         """Step one task's VecEnv until ``n_envs`` episodes end, storing the steps in its buffer.
@@ -398,8 +439,11 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
     def _after_episodes(self, n_episodes: int, runner: TaskRunner) -> None:
         """Gradient steps owed for ``n_episodes`` new episodes of ``runner``'s task, then the target update schedule."""
         # which buffers feed the updates: the task just collected, or every source
-        task_ids = [runner.info.task_id] if self.update_schedule == "per_task" else None
-        learners = [runner] if task_ids else list(self._runners.values())
+        if self.update_schedule == "per_task":
+            learners = [runner]
+        else:  # a task that has its budget has stopped learning too
+            learners = [r for r in self._runners.values() if self._has_budget(r) or r is runner]
+        task_ids = [r.info.task_id for r in learners]
         # training starts once a buffer holds a batch; episodes before that owe no updates
         if any(r.buffer.can_sample(self.task_batch_size(r.info.task_id)) for r in learners):
             self._gradient_step_debt += n_episodes * self.gradient_steps
@@ -464,6 +508,9 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
             optimizer.step()
             losses.append(loss.detach())
         self._n_updates += gradient_steps
+        for group in groups:
+            for runner in group:
+                runner.n_updates += gradient_steps
         # one sync per train() call, not per update
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", th.stack(losses).mean().item())

@@ -28,7 +28,8 @@ class TaskRunner:
         self.ep_rewards: deque = deque(maxlen=stats_window_size)
         self.ep_successes: deque = deque(maxlen=stats_window_size)
         self.n_episodes = 0
-        self.n_steps = 0  # env steps collected on this task (its own epsilon schedule)
+        self.n_steps = 0  # env steps collected on this task (its own epsilon schedule and budget)
+        self.n_updates = 0  # gradient updates its batches took part in
         # our batched cores build masks from tables (TeamEnv checks those of other envs itself); others: every step
         self.check_masks = not isinstance(vec_env, TeamVecEnv)
         # the task as it was given (an id can be built again, e.g. for phase 1's validation data)
