@@ -130,6 +130,27 @@ def test_a_budget_per_task_stops_each_task_at_its_own_steps(schedule):
         model.learn(100, timesteps_per_task=0)
 
 
+def test_updates_follow_episodes_or_env_steps():
+    """update_unit="episode": a task's updates follow its episode count; "step": its env steps, so a task
+    of short episodes (Spread-2) no longer buys more updates per env step than one of longer ones (Spread-3)."""
+    tasks = ["mattar/Spread-2-v0", "mattar/Spread-3-v0"]
+    per = {}
+    for unit, gradient_steps in (("episode", 1.0), ("step", 0.1)):
+        model = MATTAR("PINPolicy", tasks, update_unit=unit, gradient_steps=gradient_steps, use_task_rep=False, **FAST)
+        model.learn(10_000, timesteps_per_task=400)
+        episodes = {t: model._runners[t].n_episodes for t in tasks}
+        per[unit] = {t: (model.task_updates[t], episodes[t], model.task_timesteps[t]) for t in tasks}
+    for t in tasks:  # updates start once a buffer holds a batch: up to batch_size episodes owe none
+        updates, episodes, steps = per["episode"][t]
+        assert episodes - FAST["batch_size"] - FAST["n_envs"] <= updates <= episodes
+        updates, episodes, steps = per["step"][t]
+        assert updates <= 0.1 * steps and updates >= 0.1 * steps - 60  # 60: the steps of the first batch's episodes
+    ratio = {unit: per[unit]["mattar/Spread-2-v0"][0] / per[unit]["mattar/Spread-3-v0"][0] for unit in per}
+    assert ratio["episode"] > ratio["step"]
+    with pytest.raises(ValueError, match="update_unit"):
+        MATTAR("PINPolicy", tasks, update_unit="rollout", **FAST)
+
+
 @pytest.mark.parametrize("schedule", ["per_task", "global"])
 def test_exploration_anneals_per_task_or_over_all_steps(schedule):
     model = MATTAR(

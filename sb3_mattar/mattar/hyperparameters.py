@@ -27,6 +27,7 @@ if TYPE_CHECKING:
 
 TASK_REPS = ("learned", "zero")
 UPDATE_SCHEDULES = ("per_task", "summed")
+UPDATE_UNITS = ("episode", "step")
 EXPLORATION_SCHEDULES = ("per_task", "global")
 TARGET_UPDATE_SCHEDULES = ("per_task", "global")
 OPTIMIZER_STATES = ("shared", "per_task")
@@ -113,6 +114,7 @@ def validate_learner(model: MultiTaskValueDecomposition) -> None:
     )
     check_int(model.n_envs, "n_envs", low=1, what="parallel copies of each task")
     check_choice(model.update_schedule, "update_schedule", UPDATE_SCHEDULES)
+    check_choice(model.update_unit, "update_unit", UPDATE_UNITS)
     check_choice(model.exploration_schedule, "exploration_schedule", EXPLORATION_SCHEDULES)
     check_choice(model.target_update_schedule, "target_update_schedule", TARGET_UPDATE_SCHEDULES)
     check_choice(model.optimizer_state, "optimizer_state", OPTIMIZER_STATES)

@@ -71,7 +71,11 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
     :param exploration_steps: env steps of the linear epsilon decay: each task's own steps with
         ``exploration_schedule="per_task"``, the steps of all tasks together with ``"global"``.
     :param max_grad_norm: gradient norm clip.
-    :param gradient_steps: gradient steps per collected episode (may be fractional, e.g. 0.25).
+    :param gradient_steps: gradient steps per collected episode, or per env step with ``update_unit="step"``
+        (may be fractional, e.g. 0.25, or 0.01 for one update per 100 env steps).
+    :param update_unit: what ``gradient_steps`` counts: ``"episode"`` (the authors' one update per episode) or
+        ``"step"`` (env steps: a task whose solved episodes last a few steps then buys no more updates than one with
+        long episodes).
     :param update_schedule: ``"per_task"`` or ``"summed"`` (see above).
     :param exploration_schedule: ``"per_task"`` (epsilon anneals over each task's own steps) or ``"global"``.
     :param target_update_schedule: ``"per_task"`` or ``"global"`` (the authors': over all tasks).
@@ -103,6 +107,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         exploration_steps: int = 50_000,
         max_grad_norm: float = 10.0,
         gradient_steps: float = 1.0,
+        update_unit: str = "episode",
         update_schedule: str = "per_task",
         exploration_schedule: str = "per_task",
         target_update_schedule: str = "global",
@@ -154,6 +159,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         self.exploration_rate = exploration_initial_eps
         self.max_grad_norm = max_grad_norm
         self.gradient_steps = gradient_steps
+        self.update_unit = update_unit
         self.update_schedule = update_schedule
         self.exploration_schedule = exploration_schedule
         self.target_update_schedule = target_update_schedule
@@ -345,7 +351,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
                     done = sum(min(r.n_steps, timesteps_per_task) for r in runners) / (timesteps_per_task * len(runners))
                     self._current_progress_remaining = min(self._current_progress_remaining, 1.0 - done)
                 self._current_progress_remaining = max(0.0, self._current_progress_remaining)
-                self._after_episodes(rollout.n_episodes, runner)
+                self._after_rollout(rollout, runner)
                 if log_interval and self._rollout_index % log_interval == 0:
                     self.dump_logs()
         except (KeyboardInterrupt, NonFiniteError, TaskContractError):
@@ -436,8 +442,9 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
                 runner.start_episodes(self.policy, first_obs if k == 0 else None)
         self._last_obs = next(iter(self._runners.values())).last_obs
 
-    def _after_episodes(self, n_episodes: int, runner: TaskRunner) -> None:
-        """Gradient steps owed for ``n_episodes`` new episodes of ``runner``'s task, then the target update schedule."""
+    def _after_rollout(self, rollout: RolloutReturn, runner: TaskRunner) -> None:
+        """Gradient steps owed for a rollout of ``runner``'s task (per episode or env step), then the target updates."""
+        n_episodes = rollout.n_episodes
         # which buffers feed the updates: the task just collected, or every source
         if self.update_schedule == "per_task":
             learners = [runner]
@@ -446,7 +453,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         task_ids = [r.info.task_id for r in learners]
         # training starts once a buffer holds a batch; episodes before that owe no updates
         if any(r.buffer.can_sample(self.task_batch_size(r.info.task_id)) for r in learners):
-            self._gradient_step_debt += n_episodes * self.gradient_steps
+            collected = n_episodes if self.update_unit == "episode" else rollout.episode_timesteps
+            self._gradient_step_debt += collected * self.gradient_steps
             n_steps = int(self._gradient_step_debt)
             if n_steps > 0:
                 self._gradient_step_debt -= n_steps
