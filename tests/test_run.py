@@ -151,6 +151,23 @@ def test_updates_follow_episodes_or_env_steps():
         MATTAR("PINPolicy", tasks, update_unit="rollout", **FAST)
 
 
+@pytest.mark.parametrize("timeout_as_terminal", [False, True])
+def test_the_time_limit_step_is_a_truncation_or_terminal(timeout_as_terminal):
+    """Random play on Spread-4 mostly runs into the limit: a truncation bootstraps (not terminal), unless
+    ``timeout_as_terminal`` stores the limit step as terminal, as the authors' runner does."""
+    model = MATTAR("PINPolicy", ["mattar/Spread-4-v0"], timeout_as_terminal=timeout_as_terminal, use_task_rep=False, **FAST)
+    model.learn(600)
+    buffer = model.get_task_buffer("mattar/Spread-4-v0")
+    n, limit = len(buffer), model.get_task("mattar/Spread-4-v0").episode_limit
+    lengths = buffer.data["filled"][:n].sum(axis=1)
+    terminated = buffer.data["terminated"][:n].any(axis=1)
+    successes = buffer.data["reward"][:n].sum(axis=1) > 0
+    timed_out = (lengths == limit) & ~successes
+    assert timed_out.sum() >= 3
+    assert terminated[timed_out].all() == timeout_as_terminal and terminated[timed_out].any() == timeout_as_terminal
+    assert terminated[successes].all()
+
+
 @pytest.mark.parametrize("schedule", ["per_task", "global"])
 def test_exploration_anneals_per_task_or_over_all_steps(schedule):
     model = MATTAR(

@@ -124,6 +124,7 @@ def validate_learner(model: MultiTaskValueDecomposition) -> None:
             f"gradient, so no task owns its moments), got update_schedule={model.update_schedule!r}"
         )
     check_number(model.td_lambda, "td_lambda", 0.0, 1.0, what="0: one-step targets, 1: Monte Carlo returns")
+    check_bool(model.timeout_as_terminal, "timeout_as_terminal")
     check_choice(model.task_rep, "task_rep", TASK_REPS)
     check_bool(model.use_task_rep, "use_task_rep")
     check_int(model.task_rep_dim, "task_rep_dim", low=1, what="dimension of z, >= the number of source tasks")

@@ -83,6 +83,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         moments (:mod:`~sb3_mattar.mattar.optimizers`; needs ``update_schedule="per_task"``).
     :param td_lambda: lambda of the TD(lambda) targets (0: pymarl's 1-step double-Q targets). 0.8 spreads a
         sparse success reward back along an episode in one update (docs/results.md, "TD(lambda)").
+    :param timeout_as_terminal: store the step that reaches the time limit as terminal (its target is its reward
+        alone), as the authors' pymarl runner does; False (the correct MDP) bootstraps it as a truncation.
     :param sources: more source tasks, trained on besides ``env`` (rl-zoo passes ``env`` itself and
         the YAML lists the other sources here).
     :param _init_setup_model: whether to build the networks at creation.
@@ -113,6 +115,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         target_update_schedule: str = "global",
         optimizer_state: str = "shared",
         td_lambda: float = 0.8,
+        timeout_as_terminal: bool = False,
         n_envs: int = 8,
         task_rep: str = "learned",
         use_task_rep: bool = True,
@@ -166,6 +169,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         self.optimizer_state = optimizer_state
         self.task_optimizers: TaskOptimizers | None = None
         self.td_lambda = float(td_lambda)
+        self.timeout_as_terminal = timeout_as_terminal
         self._episodes_since_target_update = 0
         self._gradient_step_debt = 0.0
         self._rollout_index = 0
@@ -418,7 +422,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
             runner.n_steps += n_envs
             steps += 1
             done_idx = np.flatnonzero(dones)
-            store_step(buffer, actions, rewards, new_obs, infos, done_idx)
+            store_step(buffer, actions, rewards, new_obs, infos, done_idx, self.timeout_as_terminal)
             if done_idx.size:
                 # a finished copy starts its next episode with a zero GRU state
                 runner.hidden.view(1, n_envs, n_agents, -1)[:, done_idx] = 0.0

@@ -60,14 +60,18 @@ def store_step(
     new_obs: dict[str, np.ndarray],
     infos: list[dict[str, Any]],
     done_idx: np.ndarray,
+    timeout_as_terminal: bool = False,
 ) -> None:
     """Add one vectorised step to the buffer; finished copies close their episode and start the next one.
 
     Time limits are not terminal: a truncated episode stores its last observation (for the
-    bootstrap), a terminated one marks ``terminated``.
+    bootstrap), a terminated one marks ``terminated``; ``timeout_as_terminal`` marks a truncation
+    ``terminated`` too (no bootstrap, as the authors' runner stores it).
     """
     next_obs = with_terminal_obs(new_obs, infos, done_idx)
     truncated = np.array([infos[i].get("TimeLimit.truncated", False) for i in done_idx], dtype=bool)
+    if timeout_as_terminal:
+        truncated[:] = False
     terminated = np.zeros(len(infos), dtype=bool)
     terminated[done_idx] = ~truncated
     buffer.add_step(actions, rewards, terminated, next_obs["obs"], next_obs["state"], next_obs["action_mask"])
