@@ -21,6 +21,7 @@ Common rules (shared with Navigation, see :class:`GridCore`):
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -212,12 +213,21 @@ class GridCore(BatchedTaskCore):
         )
 
     # -- reset ----------------------------------------------------------------------------------
+    def reset(
+        self,
+        indices: Sequence[int] | np.ndarray | None = None,
+        seeds: Sequence[int | None] | None = None,
+        options: Sequence[dict[str, Any] | None] | None = None,
+    ) -> None:
+        super().reset(indices, seeds, options)
+        # once for all the copies reset: once per copy would cost B^2 on a large batch
+        self._update_pairs()
+
     def _reset_one(self, i: int, rng: np.random.Generator, options: dict[str, Any]) -> None:
         if "agents" in options or "landmarks" in options:
             self.set_positions(options.get("agents"), options.get("landmarks"), index=i)
             return
         self.agent_cells[i], self.landmark_cells[i] = self._spawn(rng)
-        self._update_pairs()
 
     def _spawn(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Agents on distinct random cells; landmarks on distinct cells out of every agent's reach."""
