@@ -221,26 +221,82 @@ def _spread_after(agents, actions, grid=8):
     return env.core.pos[0].tolist()
 
 
-def test_spread_two_agents_into_one_cell_both_stay():
-    assert _spread_after([[2, 2], [2, 4]], [EAST, WEST]) == [[2, 2], [2, 4]]
+def _authors_moves(agents, actions, grid):
+    """Spread's moves, the rule in its own words, one agent at a time: every agent names a target cell
+    (its own cell when it stays or its move is off the grid); all agents that name the same cell stay
+    put; every other agent moves."""
+    offsets = {NOOP: (0, 0), NORTH: (-1, 0), SOUTH: (1, 0), WEST: (0, -1), EAST: (0, 1)}
+    named = []
+    for (row, col), action in zip(agents, actions, strict=True):
+        d_row, d_col = offsets[int(action)]
+        cell = (row + d_row, col + d_col)
+        named.append(cell if 0 <= cell[0] < grid and 0 <= cell[1] < grid else (row, col))
+    return [list(agents[i]) if named.count(named[i]) > 1 else list(named[i]) for i in range(len(agents))]
 
 
-def test_spread_move_into_a_staying_agent_is_cancelled():
-    assert _spread_after([[2, 2], [2, 3]], [EAST, NOOP]) == [[2, 2], [2, 3]]
+SPREAD_MOVES = {
+    # name: (agents, actions, where they end)
+    "swap": ([[2, 2], [2, 3]], [EAST, WEST], [[2, 3], [2, 2]]),
+    "two into one cell": ([[2, 2], [2, 4]], [EAST, WEST], [[2, 2], [2, 4]]),
+    "three into one cell": ([[2, 2], [1, 3], [2, 4]], [EAST, SOUTH, WEST], [[2, 2], [1, 3], [2, 4]]),
+    "into a staying agent": ([[2, 2], [2, 3]], [EAST, NOOP], [[2, 2], [2, 3]]),
+    "follow into a vacated cell": ([[2, 2], [2, 3]], [EAST, EAST], [[2, 3], [2, 4]]),
+    "chain": ([[2, 1], [2, 2], [2, 3], [2, 4]], [EAST] * 4, [[2, 2], [2, 3], [2, 4], [2, 5]]),
+    "rotation": ([[2, 2], [2, 3], [3, 3], [3, 2]], [EAST, SOUTH, WEST, NORTH], [[2, 3], [3, 3], [3, 2], [2, 2]]),
+    # agents 1 and 2 name (2, 4) and stay; agent 0 alone names agent 1's cell and enters it (one pass)
+    "into a blocked agent's cell": ([[2, 2], [2, 3], [2, 5]], [EAST, EAST, WEST], [[2, 3], [2, 3], [2, 5]]),
+    # the stopped head of a chain does not stop the rest: each follower enters a cell that stays occupied
+    "behind a blocked head": (
+        [[2, 1], [2, 2], [2, 3], [2, 5]],
+        [EAST, EAST, EAST, WEST],
+        [[2, 2], [2, 3], [2, 3], [2, 5]],
+    ),
+    # off the grid names the agent's own cell: alone it stays, and a move into that cell is stopped
+    "off the grid": ([[0, 0], [1, 0], [7, 7]], [NORTH, NORTH, EAST], [[0, 0], [1, 0], [7, 7]]),
+    "off the grid into a vacated cell": ([[0, 1], [0, 0]], [WEST, WEST], [[0, 1], [0, 0]]),
+    # two agents on one cell name it when they stay, so a third cannot enter; leaving it is free
+    "a shared cell stays shared": ([[2, 3], [2, 3], [2, 2]], [NOOP, NOOP, EAST], [[2, 3], [2, 3], [2, 2]]),
+    "leaving a shared cell": ([[2, 3], [2, 3]], [NORTH, SOUTH], [[1, 3], [3, 3]]),
+    "both leave a shared cell the same way": ([[2, 3], [2, 3]], [EAST, EAST], [[2, 3], [2, 3]]),
+}
 
 
-def test_spread_swap_is_cancelled():
-    assert _spread_after([[2, 2], [2, 3]], [EAST, WEST]) == [[2, 2], [2, 3]]
+@pytest.mark.parametrize("case", list(SPREAD_MOVES))
+def test_spread_moves_follow_the_authors_rule(case):
+    agents, actions, expected = SPREAD_MOVES[case]
+    assert _authors_moves(agents, actions, grid=8) == expected  # the reference reads the rule as intended
+    assert _spread_after(agents, actions) == expected
 
 
-def test_spread_follow_into_a_vacated_cell_is_allowed():
-    assert _spread_after([[2, 2], [2, 3]], [EAST, EAST]) == [[2, 3], [2, 4]]
+@pytest.mark.parametrize("n_agents, grid", [(2, 2), (3, 3), (4, 4), (6, 4), (9, 15), (15, 5)])
+def test_spread_moves_equal_the_authors_rule_step_for_step(n_agents, grid):
+    """Random joint actions (off-grid ones included) from random states with shared cells, for many
+    steps: the core's cells equal the reference's after every step, in every copy."""
+    n_envs, steps = 16, 150
+    rng = np.random.default_rng(n_agents * 100 + grid)
+    core = SpreadEnv(n_agents, grid_size=grid, sight=grid - 1, episode_limit=10**6).core.spawn(n_envs)
+    ref = [rng.integers(0, grid, (n_agents, 2)).tolist() for _ in range(n_envs)]  # cells may repeat
+    core.reset(options=[{"agents": agents} for agents in ref])
+    moved = stopped = shared = 0
+    for _ in range(steps):
+        actions = rng.integers(0, 5, (n_envs, n_agents))
+        before = core.pos
+        core.step(actions)
+        ref = [_authors_moves(ref[i], actions[i], grid) for i in range(n_envs)]
+        pos = core.pos
+        np.testing.assert_array_equal(pos, ref)
+        wanted = (actions != NOOP) & (_targets_on_grid(before, actions, grid))
+        changed = (pos != before).any(-1)
+        moved, stopped = moved + int((wanted & changed).sum()), stopped + int((wanted & ~changed).sum())
+        shared += sum(len({tuple(c) for c in copy}) < n_agents for copy in pos.tolist())
+    # the comparison covered both outcomes of a move and states with shared cells
+    assert moved > 0 and stopped > 0 and (shared > 0 or n_agents == 1)
 
 
-def test_spread_cancellation_cascades():
-    # agents 1 and 2 clash on (2, 4) and stay; then agent 0's move into agent 1's cell is cancelled too
-    agents = [[2, 2], [2, 3], [2, 5]]
-    assert _spread_after(agents, [EAST, EAST, WEST]) == agents
+def _targets_on_grid(pos, actions, grid):
+    offsets = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]])
+    target = pos + offsets[actions]
+    return ((target >= 0) & (target < grid)).all(-1)
 
 
 def test_gather_agents_may_share_cells():
@@ -264,6 +320,14 @@ def test_spread_needs_a_perfect_matching():
     assert _spread_success([[2, 2], [6, 6], [6, 2]], landmarks) == (0.0, False, False, None)
     # agent 1 moved next to landmark 1: agent 0 takes landmark 2, agent 2 landmark 0
     assert _spread_success([[2, 2], [0, 1], [6, 2]], landmarks) == (1.0, True, False, True)
+
+
+def test_spread_agents_sharing_a_cell_are_distinct_agents_for_the_matching():
+    # agents 0 and 1 on one cell, each within reach of landmarks 0 and 1: they take one each
+    landmarks = [[2, 4], [4, 2], [7, 7]]
+    assert _spread_success([[2, 2], [2, 2], [6, 6]], landmarks)[:2] == (1.0, True)
+    # the third landmark is out of everyone's reach: no success, sharing or not
+    assert _spread_success([[2, 2], [2, 2], [0, 0]], landmarks)[:2] == (0.0, False)
 
 
 def test_spread_success_needs_every_landmark_covered():

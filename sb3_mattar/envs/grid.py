@@ -272,7 +272,9 @@ class GridCore(BatchedTaskCore):
         return reward, success.copy(), truncated, success
 
     def _resolve_moves(self, cur: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """Agents may share cells: every move happens."""
+        """Where the agents end up, ``[B, N]`` cells, given their cells and the cells their actions
+        name (off-grid moves already name the agent's own cell). Here agents may share cells: every
+        move happens (Gather, Navigation); :class:`SpreadCore` stops agents that name the same cell."""
         return target
 
     def _reach_matrix(self) -> np.ndarray:
@@ -307,18 +309,18 @@ class GridCore(BatchedTaskCore):
 class SpreadCore(GridCore):
     """Spread: N agents must cover N landmarks one-to-one (batched core of :class:`SpreadEnv`).
 
-    Collision rule (no two agents ever share a cell): every agent proposes its target cell (its own
-    cell for a no-op or an off-grid move). A move is cancelled, i.e. the agent stays where it was,
-    when its target cell is also the final cell of another agent (another agent moving there, or
-    staying there) or when two agents would swap cells. Cancelling a move can block another move
-    into the cancelled agent's cell, so the rule is applied again until nothing changes (at most N
-    rounds, vectorised over copies and agents). Chains and rotations into cells being vacated are
-    allowed.
+    Moves (the rule of the authors' grid MPE): every agent names a target cell (its own cell when it
+    stays or its move is off the grid); all agents that name the same cell stay put; every other
+    agent moves. The rule is applied once per step, not repeated: so two agents may swap cells, a
+    rotation moves as a whole, and an agent may enter the cell of an agent that was stopped (the two
+    then share it; behind a stopped head, a chain still moves up). Agents start on distinct cells,
+    but may share one later.
 
     Success: every agent is within reach (Chebyshev <= ``reach``) of a landmark and the landmarks
     can be matched one-to-one to distinct agents within reach (a perfect matching of the reach
     graph, checked with ``scipy.optimize.linear_sum_assignment`` only where every agent and every
-    landmark has a partner in reach).
+    landmark has a partner in reach). Agents on one cell count as distinct agents: each can take
+    its own landmark.
     """
 
     def __init__(self, n_agents: int, n_envs: int = 1, task_id: str | None = None, **kwargs: Any) -> None:
@@ -326,19 +328,9 @@ class SpreadCore(GridCore):
         super().__init__(n_agents=n_agents, n_envs=n_envs, task_id=task_id, **kwargs)
 
     def _resolve_moves(self, cur: np.ndarray, target: np.ndarray) -> np.ndarray:
-        moving = target != cur
-        if not moving.any():
-            return target
-        into = target[:, :, None] == cur[:, None, :]  # [B, i, j]: i moves into j's cell
-        swap = (into & into.transpose(0, 2, 1)).any(-1) & moving
-        tgt = np.where(swap, cur, target)
-        for _ in range(self.n_agents):
-            # a move into a cell that another agent also ends up in (the count includes oneself)
-            clash = ((tgt[:, :, None] == tgt[:, None, :]).sum(-1) > 1) & (tgt != cur)
-            if not clash.any():
-                break
-            tgt = np.where(clash, cur, tgt)
-        return tgt
+        # how many agents of the copy name each agent's target cell, the agent itself included
+        named = (target[:, :, None] == target[:, None, :]).sum(-1)
+        return np.where(named == 1, target, cur)
 
     def _success(self) -> np.ndarray:
         reach = self._reach_matrix()
