@@ -5,6 +5,9 @@ Common rules (shared with Navigation, see :class:`GridCore`):
 - the grid has ``grid_size x grid_size`` cells, row 0 is north; positions are ``(row, col)``.
 - actions: 0 no-op, 1 north (row - 1), 2 south (row + 1), 3 west (col - 1), 4 east (col + 1);
   a move off the grid is unavailable in the action mask (and a no-op if taken anyway).
+- moves: in Spread, agents that name the same cell stay put and every other agent moves, so swaps
+  succeed and agents may come to share a cell (:class:`SpreadCore`); in Gather and Navigation every
+  move happens.
 - an agent sees another entity only within its sight square (Chebyshev distance <= ``sight``).
 - observation of agent i: own token ``[1, row/S, col/S]``, then one token per other agent
   (group ``"ally"``, agents in index order without i) and one per landmark (group ``"landmark"``),
