@@ -17,12 +17,13 @@ from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, RolloutReturn, Schedule
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout
+from sb3_mattar.common.progress import ProgressLinesCallback, is_terminal
 from sb3_mattar.common.tasks import get_layout, task_episode_limit, task_id_of
 from sb3_mattar.common.team_env import TaskContractError
 from sb3_mattar.common.utils import with_torch_threads
@@ -369,6 +370,18 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
             self._timesteps_per_task = None
         callback.on_training_end()
         return self
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        """SB3's callbacks; off a terminal (a file, a CI log) the progress bar is a plain line every few seconds."""
+        if not progress_bar or is_terminal():
+            return super()._init_callback(callback, progress_bar)
+        if callback is None:
+            given = []
+        elif isinstance(callback, list):
+            given = callback
+        else:
+            given = [callback if isinstance(callback, BaseCallback) else ConvertCallback(callback)]
+        return super()._init_callback([*given, ProgressLinesCallback("env steps (all tasks)")], progress_bar=False)
 
     def _next_runner(self, runners: list[TaskRunner]) -> TaskRunner | None:
         """The next task of the round-robin that still has steps of its budget left (None: none has)."""

@@ -13,13 +13,14 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout
+from sb3_mattar.common.progress import progress
 from sb3_mattar.common.validation import (
     check_finite_loss,
     check_int,
     check_number,
 )
 from sb3_mattar.mattar.explainer import RepresentationExplainer, prediction_error
-from sb3_mattar.mattar.transitions import TensorDict, TransitionData, _progress, collect_random_transitions
+from sb3_mattar.mattar.transitions import TensorDict, TransitionData, collect_random_transitions
 
 
 @dataclasses.dataclass
@@ -118,7 +119,7 @@ def train_explainer(
     history = ExplainerHistory(train={k: [] for k in datasets})
     stop = _EarlyStop(patience, min_delta)
     explainer.train()
-    bar = _progress(n_updates, progress_bar, "phase 1: explainer updates")
+    bar = progress(n_updates, progress_bar, "phase 1: explainer updates")
     start = time.perf_counter()
     try:
         for update in range(1, n_updates + 1):

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from sb3_mattar.common.progress import progress
 from sb3_mattar.common.validation import (
     check_finite_loss,
     check_int,
@@ -16,7 +17,7 @@ from sb3_mattar.common.validation import (
 from sb3_mattar.mattar.explainer import RepresentationExplainer, prediction_error
 from sb3_mattar.mattar.losses import transfer_objective
 from sb3_mattar.mattar.task_rep import TaskRepresentation
-from sb3_mattar.mattar.transitions import TransitionData, _progress
+from sb3_mattar.mattar.transitions import TransitionData
 
 
 def fit_task_weights(
@@ -90,7 +91,7 @@ def fit_task_weights(
     requires_grad = [p.requires_grad for p in explainer.parameters()]
     explainer.requires_grad_(False)  # freeze theta
     explainer.eval()
-    bar = _progress(n_updates, progress_bar, "transfer: inferring mu")
+    bar = progress(n_updates, progress_bar, "transfer: inferring mu")
     try:
         own_fit = _own_fits(explainer, data, z_src, lambda1, lambda2, eval_size, seed) if lambda_loc else None
         weights = {"lambda_h": lambda_h, "lambda_loc": lambda_loc, "lambda1": lambda1, "lambda2": lambda2}

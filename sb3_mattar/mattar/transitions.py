@@ -9,8 +9,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import warnings
-from typing import Any
 
 import numpy as np
 import torch as th
@@ -18,6 +16,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout
+from sb3_mattar.common.progress import progress
 from sb3_mattar.common.tasks import get_layout, task_id_of
 from sb3_mattar.common.team_env import TaskContractError
 from sb3_mattar.common.validation import (
@@ -192,7 +191,7 @@ def collect_random_transitions(
     if seed is not None:
         vec_env.seed(seed)
     obs = vec_env.reset()
-    bar = _progress(n_iters * n_envs, progress_bar, f"random-policy steps on {task_id}")
+    bar = progress(n_iters * n_envs, progress_bar, f"random-policy steps on {task_id}")
     for it in range(n_iters):
         rows = slice(it * n_envs, (it + 1) * n_envs)
         actions = sample_masked_actions(obs["action_mask"], rng)
@@ -234,17 +233,3 @@ def _check_collected(buf: dict[str, np.ndarray], n_envs: int, task_id: str) -> N
     row, agent = (int(i) for i in np.argwhere(bad)[0])
     where = f"task {task_id!r}: action_mask at random-policy collection step {row // n_envs + 1} (env copy {row % n_envs})"
     check_mask(mask[row], where, batched=False, exc=TaskContractError)
-
-
-def _progress(total: int, enabled: bool, desc: str) -> Any:
-    """A progress bar as SB3's ``progress_bar=True`` draws it (tqdm with rich), or None when disabled."""
-    if not enabled:
-        return None
-    try:
-        from tqdm import TqdmExperimentalWarning
-        from tqdm.rich import tqdm
-
-        warnings.filterwarnings("ignore", category=TqdmExperimentalWarning)
-    except ImportError:
-        from tqdm import tqdm
-    return tqdm(total=total, desc=desc)
