@@ -54,8 +54,8 @@ class MATTAR(MultiTaskValueDecomposition):
     :param finetune_initial_eps: where the epsilon decay of a task registered by ``adapt()`` starts when
         ``learn(env=...)`` fine-tunes on it (None: ``exploration_final_eps``, as the authors' code, which resumes
         the step counter with the model). Starting at ``exploration_initial_eps`` instead fills the new task's
-        buffer with near-random episodes and can lose the transferred policy (docs/results.md, "Fine-tuning on
-        the hardest unseen tasks"). Source tasks, and tasks given a z by ``register_task``, start at
+        buffer with near-random episodes and can lose the transferred policy (docs/results.md, "Figure 4:
+        fine-tuning"). Source tasks, and tasks given a z by ``register_task``, start at
         ``exploration_initial_eps``.
     :param kwargs: the learner's parameters (``learning_rate``, ``buffer_size``, ``gradient_steps``,
         ``use_task_rep``, ``task_rep_dim``, ``seed``, ``n_threads``... see

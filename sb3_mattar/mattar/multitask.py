@@ -83,7 +83,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
     :param optimizer_state: ``"shared"`` (one optimizer) or ``"per_task"``: each task's updates keep their own
         moments (:mod:`~sb3_mattar.mattar.optimizers`; needs ``update_schedule="per_task"``).
     :param td_lambda: lambda of the TD(lambda) targets (0: pymarl's 1-step double-Q targets). 0.8 spreads a
-        sparse success reward back along an episode in one update (docs/results.md, "TD(lambda)").
+        sparse success reward back along an episode in one update (docs/results.md, "Deviations from the paper").
     :param timeout_as_terminal: store the step that reaches the time limit as terminal (its target is its reward
         alone), as the authors' pymarl runner does; False (the correct MDP) bootstraps it as a truncation.
     :param sources: more source tasks, trained on besides ``env`` (rl-zoo passes ``env`` itself and
