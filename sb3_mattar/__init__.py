@@ -6,6 +6,7 @@ from sb3_mattar.common.team_env import TaskContractError, TeamEnv
 from sb3_mattar.common.vec_env import TeamVecEnv, get_layout, make_team_vec_env
 from sb3_mattar.mattar import MATTAR, MATTARCheckpointCallback, PINPolicy
 from sb3_mattar.mattar.mattar import infer_task_representation
+from sb3_mattar.mattar.saving import UnsafeModelFileError
 from sb3_mattar.mattar.task_rep import TaskRepresentation, orthonormal_representations
 
 with open(os.path.join(os.path.dirname(__file__), "version.txt")) as file_handler:
@@ -21,6 +22,7 @@ __all__ = [
     "TaskContractError",
     "TeamEnv",
     "TeamVecEnv",
+    "UnsafeModelFileError",
     "get_layout",
     "infer_task_representation",
     "make_team_vec_env",

@@ -16,6 +16,7 @@ import torch as th
 from stable_baselines3.common.callbacks import CheckpointCallback
 
 from sb3_mattar import MATTAR, MATTARCheckpointCallback
+from sb3_mattar.common.serialization import read_tree, write_tree
 from sb3_mattar.mattar.checkpoint import CheckpointError
 from tests._settings import FAST
 
@@ -247,3 +248,79 @@ def test_previous_actions_survive_a_checkpoint(tmp_path):
     actions, state = reference.predict(obs, None, deterministic=True, task_id=TASKS[0])
     assert state.shape[-1] == reference.policy.agent_net.state_dim
     np.testing.assert_array_equal(state[..., -1], actions + 1)
+
+
+# -- a checkpoint's running state is checked field by field ----------------------------------------
+def rewrite_run_state(src, dst, change) -> None:
+    """Copy checkpoint ``src`` to ``dst`` with ``change(running)`` applied to the first task's running state."""
+    prefix = "mattar/checkpoint"
+    with zipfile.ZipFile(src) as archive, zipfile.ZipFile(dst, "w") as out:
+        tree = read_tree(archive, prefix)
+        change(tree["tasks"][0]["running"])
+        for name in archive.namelist():
+            if name != f"{prefix}.json" and not name.startswith(f"{prefix}/"):
+                out.writestr(name, archive.read(name))
+        write_tree(out, prefix, tree)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A checkpoint with running episodes and the previous-action input (the GRU state's last column)."""
+    model = new_model(use_task_rep=False)
+    assert model.policy.agent_net.last_action
+    path = tmp_path_factory.mktemp("ckpt") / "ckpt.zip"
+    model.learn(300, callback=MATTARCheckpointCallback(path, save_freq=10**9))
+    return model, path
+
+
+def _set(running, keys, change) -> None:
+    *parents, last = keys
+    for key in parents:
+        running = running[key]
+    running[last] = change(running[last])
+
+
+def _at(index, value):
+    def change(array):
+        array = array.copy()
+        array[index] = value
+        return array
+
+    return change
+
+
+@pytest.mark.parametrize(
+    ("keys", "change", "message"),
+    [
+        (("hidden",), _at((0, 1, 3), np.nan), r"saved GRU state is nan at index \(0, 1, 3\)"),
+        (("hidden",), _at((0, 1, 3), 1e30), r"saved GRU state holds 1e\+30 at index \(0, 1, 3\): GRU state values lie in \[-1, 1\]"),
+        (("hidden",), _at((0, 2, -1), 1e30), r"saved GRU state holds previous action code 1e\+30 at index \(0, 2, 64\)"),
+        (("hidden",), _at((0, 0, -1), -1.0), r"saved GRU state holds previous action code -1 .*codes are whole numbers in \[0, 5\]"),
+        (("hidden",), lambda a: a[..., :-1], r"saved GRU state has shape \(1, 4, 64\), expected shape \(1, 4, 65\)"),
+        (("last_obs", "obs"), _at((1, 0, 2), np.nan), r"saved observation 'obs' is nan at index \(1, 0, 2\)"),
+        (("last_obs", "state"), lambda a: a.astype(np.int64), r"saved observation 'state' has dtype int64, expected float"),
+        (("last_obs", "action_mask"), _at((0, 1, 2), 2), r"saved observation 'action_mask' of agent 1 .*holds 2"),
+        (("last_obs", "action_mask"), _at((0, 1), 0), r"saved observation 'action_mask' of agent 1 .*no available action"),
+        (("env", "core", "t"), lambda a: a[1:], r"saved env state 't' has shape \(1,\), expected \(2,\)"),
+        (("env", "core", "t"), _at(0, -3), r"saved env state 't' \[-3, 0\] is outside \[0, \d+\]"),
+        (("env", "core", "t"), lambda a: a.astype(np.float64), r"saved env state 't' has dtype float64, expected integer"),
+        (("env", "core", "arrays", "cells"), lambda a: a[:1], r"saved env state 'cells' has shape \(1, 4\), expected \(2, 4\)"),
+        (("env", "core", "rngs"), lambda rngs: [{"bit_generator": "PCG64"}, rngs[1]], r"saved env state 'rngs'\[0\] is not a numpy random generator state"),
+        (("env", "returns"), lambda a: a[:1], r"saved env state 'returns' has shape \(1,\), expected \(2,\)"),
+        (("env", "returns"), _at(1, np.inf), r"saved env state 'returns' is inf at index \(1,\)"),
+        (("env", "lengths"), _at(0, -1), r"saved env state 'lengths' .*\[-1, 0\] is outside"),
+        (("env", "seeds"), lambda seeds: [1.5, None], r"saved env state 'seeds' must be a list of 2 ints or None"),
+    ],
+)
+def test_running_state_is_checked_on_load(checkpoint, tmp_path, keys, change, message):
+    model, path = checkpoint
+    bad = tmp_path / "bad.zip"
+    rewrite_run_state(path, bad, lambda running: _set(running, keys, change))
+    with pytest.raises(CheckpointError, match=r"task 'mattar/Spread-2-v0': " + message):
+        MATTAR.load_checkpoint(bad)
+    # the same rewrite without the change loads and continues the run
+    same = tmp_path / "same.zip"
+    rewrite_run_state(path, same, lambda running: None)
+    resumed = MATTAR.load_checkpoint(same)
+    assert resumed.num_timesteps == model.num_timesteps and resumed._n_updates == model._n_updates
+    np.testing.assert_array_equal(resumed._runners[TASKS[0]].hidden.numpy(), model._runners[TASKS[0]].hidden.numpy())

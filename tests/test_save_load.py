@@ -2,6 +2,14 @@
 
 from __future__ import annotations
 
+import io
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
+import time
+
 import numpy as np
 import pytest
 import torch as th
@@ -112,3 +120,68 @@ def test_files_saved_before_the_previous_action_input_load_without_it(tmp_path, 
     loaded = MATTAR.load(tmp_path / "old.zip")
     assert not loaded.policy.agent_net.last_action and loaded.policy.agent_net.agent_id_bits == 0
     assert state_dicts_equal(old.policy.state_dict(), loaded.policy.state_dict())
+
+
+# -- crash-safe save -------------------------------------------------------------------------------
+def _save_forever(model: MATTAR, path, started) -> None:
+    started.set()
+    while True:
+        model.save(path)
+
+
+@pytest.mark.skipif("fork" not in multiprocessing.get_all_start_methods(), reason="forks the test process")
+def test_save_killed_at_any_moment_leaves_the_previous_file(tmp_path):
+    """A child saving to one path again and again is SIGKILLed at 10 delays: the file always loads
+    (issue 40: 7 of 8 such kills left a broken file). Loading removes the killed saves' temporary files."""
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **{**FAST, "use_task_rep": False})
+    path = tmp_path / "model.zip"
+    model.save(path)
+    expected = model.policy.state_dict()
+    context = multiprocessing.get_context("fork")  # a forked child saves at once, without importing torch again
+    mid_write = 0
+    for delay in np.linspace(0.0, 0.2, 10):
+        started = context.Event()
+        child = context.Process(target=_save_forever, args=(model, path, started), daemon=True)
+        child.start()
+        assert started.wait(30)
+        time.sleep(delay)
+        child.kill()
+        child.join()
+        assert child.exitcode == -signal.SIGKILL
+        mid_write += (tmp_path / f".model.zip.tmp-{child.pid}").exists()
+        loaded = MATTAR.load(path)
+        assert state_dicts_equal(loaded.policy.state_dict(), expected), f"after a kill at {delay:.3f} s"
+        assert not list(tmp_path.glob(".model.zip.tmp-*")), "the load left a dead process's temporary file"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.zip"]
+    # the kills hit saves in progress (a save takes ~20 ms, the gap between two saves far less)
+    assert mid_write >= 3
+
+
+def test_save_removes_temporary_files_of_dead_processes_only(tmp_path):
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **{**FAST, "use_task_rep": False})
+    finished = subprocess.Popen([sys.executable, "-c", "pass"])
+    finished.wait()
+    dead, alive = tmp_path / f".m.zip.tmp-{finished.pid}", tmp_path / f".m.zip.tmp-{os.getppid()}"
+    other = tmp_path / f".other.zip.tmp-{finished.pid}"
+    for f in (dead, alive, other):
+        f.write_bytes(b"partial")
+    model.save(tmp_path / "m.zip")
+    # a live process may still be writing its file; another target's files are not this save's business
+    assert not dead.exists() and alive.exists() and other.exists()
+    assert MATTAR.load(tmp_path / "m.zip").num_timesteps == model.num_timesteps
+
+
+def test_save_paths_follow_sb3(tmp_path):
+    """``.zip`` is appended to a path without suffix, a folder's name gets ``_2``, a file object is written directly."""
+    model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **{**FAST, "use_task_rep": False})
+    model.save(tmp_path / "plain")
+    model.save(str(tmp_path / "named.model"))
+    (tmp_path / "folder.zip").mkdir()
+    with pytest.warns(UserWarning, match="is a folder"):
+        model.save(tmp_path / "folder.zip")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["folder.zip", "folder.zip_2", "named.model", "plain.zip"]
+    buffer = io.BytesIO()
+    model.save(buffer)
+    buffer.seek(0)
+    assert state_dicts_equal(MATTAR.load(buffer).policy.state_dict(), model.policy.state_dict())
+    assert state_dicts_equal(MATTAR.load(tmp_path / "plain").policy.state_dict(), model.policy.state_dict())

@@ -91,8 +91,14 @@ class BatchedTaskCore(ABC):
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
-        """Restore what :meth:`get_state` returned (same task, same number of copies)."""
+        """Restore what :meth:`get_state` returned (same task, same number of copies).
+
+        Every field is checked (shape, dtype, finite values, step counts in ``[0, episode_limit]``)
+        before anything is assigned, so a bad state raises a ValueError naming the field and
+        leaves the env as it was.
+        """
         from sb3_mattar.common.serialization import generator_from_state
+        from sb3_mattar.common.validation import check_array
 
         if self.state_arrays is None:
             raise ValueError(f"{type(self).__name__} cannot restore running episodes")
@@ -102,13 +108,23 @@ class BatchedTaskCore(ABC):
                 f"saved env state has arrays {sorted(arrays)} and {len(rngs)} copies; "
                 f"{type(self).__name__} has {sorted(self.state_arrays)} and {self.n_envs}"
             )
+        values = {}
         for name in self.state_arrays:
-            target, value = getattr(self, name), np.asarray(arrays[name])
-            if value.shape != target.shape:
-                raise ValueError(f"saved env state {name!r} has shape {value.shape}, the env {target.shape}")
-            target[...] = value
-        self.t[...] = np.asarray(state["t"])
-        self.rngs = [generator_from_state(s) for s in rngs]
+            target = getattr(self, name)
+            values[name] = check_array(arrays[name], f"saved env state {name!r}", target.shape, target.dtype.kind)
+        t = check_array(state["t"], "saved env state 't'", self.t.shape, "iu")
+        if t.min() < 0 or t.max() > self.episode_limit:
+            raise ValueError(f"saved env state 't' {t.tolist()} is outside [0, {self.episode_limit}]")
+        generators = []
+        for i, saved in enumerate(rngs):
+            try:
+                generators.append(generator_from_state(saved))
+            except (TypeError, KeyError, ValueError) as e:
+                raise ValueError(f"saved env state 'rngs'[{i}] is not a numpy random generator state ({type(e).__name__}: {e})") from e
+        for name, value in values.items():
+            getattr(self, name)[...] = value
+        self.t[...] = t
+        self.rngs = generators
         self._after_set_state()
 
     def _after_set_state(self) -> None:  # noqa: B027  (a hook: most cores derive nothing)

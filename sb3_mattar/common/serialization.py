@@ -15,6 +15,7 @@ import json
 import os
 import pathlib
 import random
+import warnings
 import zipfile
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -108,18 +109,33 @@ def with_suffix(path: str | pathlib.Path, suffix: str = ".zip") -> pathlib.Path:
     return path if path.suffix else path.with_suffix(suffix)
 
 
+def model_save_path(path: str | pathlib.Path) -> pathlib.Path:
+    """The file SB3's ``save_to_zip_file`` writes for ``path``: ``.zip`` appended when it has no suffix,
+    ``_2`` appended (with a warning) while it names a folder."""
+    path = with_suffix(path)
+    while path.is_dir():
+        warnings.warn(f"Path '{path}' is a folder. Will save instead to {path}_2", stacklevel=3)
+        path = pathlib.Path(f"{path}_2")
+    return path
+
+
+def _temp_name(path: pathlib.Path, pid: int | str) -> pathlib.Path:
+    return path.with_name(f".{path.name}.tmp-{pid}")
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | pathlib.Path) -> Iterator[pathlib.Path]:
     """Yield a temporary path next to ``path``; when the block succeeds, the file replaces ``path`` at once.
 
     The temporary file is in the same folder (``os.replace`` is atomic within one file system)
     and is flushed to disk first, so ``path`` always holds either the old file or the complete
-    new one, even if the process is killed mid-write. Temporary files of earlier, killed writes
-    to the same path are removed.
+    new one, even if the process is killed mid-write. Temporary files that killed processes left
+    next to ``path`` are removed first (:func:`remove_stale_temps`).
     """
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    remove_stale_temps(path)
+    tmp = _temp_name(path, os.getpid())
     try:
         yield tmp
         with open(tmp, "rb+") as f:
@@ -129,9 +145,36 @@ def atomic_path(path: str | pathlib.Path) -> Iterator[pathlib.Path]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-    for stale in glob.glob(glob.escape(str(path.with_name(f".{path.name}.tmp-"))) + "*"):
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(stale)
+
+
+def remove_stale_temps(path: str | pathlib.Path) -> None:
+    """Delete the temporary files (``.<name>.tmp-<pid>``) of :func:`atomic_path` writes to ``path`` whose
+    process no longer runs: a process killed mid-write leaves one behind.
+
+    A file whose process is alive (another writer, or an unrelated process that got the same
+    id) is kept; files that cannot be deleted (a read-only folder) are left alone.
+    """
+    path = pathlib.Path(path)
+    prefix = _temp_name(path, "")
+    for name in glob.glob(glob.escape(str(prefix)) + "*"):
+        pid = name[len(str(prefix)) :]
+        if pid.isdigit() and not _process_alive(int(pid)):
+            with contextlib.suppress(OSError):
+                os.unlink(name)
+
+
+def _process_alive(pid: int) -> bool:
+    if os.name == "nt":  # os.kill(pid, 0) would send CTRL_C_EVENT there: keep every file
+        return True
+    try:
+        os.kill(pid, 0)  # signal 0: only checks that the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    except OverflowError:  # not a process id at all
+        return False
+    return True
 
 
 def is_zip(path: str | pathlib.Path) -> bool:

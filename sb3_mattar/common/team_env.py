@@ -13,10 +13,12 @@ TeamEnv checks the task contract and raises :class:`TaskContractError` with what
 what was found: agents with different rewards or a rewards dict that leaves out an agent that
 acted, no ``state()`` or one that returns None, agents that leave mid-episode without action
 masks, agents missing from ``possible_agents``, observation or state widths that do not match
-the entity layout, action masks with values other than 0 / 1 or with no available action for an
-agent, and actions outside the action mask. NaN or infinite observations, states and rewards
-raise :class:`~sb3_mattar.common.validation.NonFiniteError`. Every message names the agent and
-the step.
+the entity layout, an agent's observation whose shape differs from the first one seen (its
+values are read flattened, so a reshape would mix them up), rewards that are not real numbers
+(a size-1 array counts as its value; a string, None or a longer array does not), action masks
+with values other than 0 / 1 or with no available action for an agent, and actions outside the
+action mask. NaN or infinite observations, states and rewards raise
+:class:`~sb3_mattar.common.validation.NonFiniteError`. Every message names the agent and the step.
 
 What only a step can show is checked at the first step that shows it: the rewards (equal for
 every agent, finite) exist once the env steps, so ``MATTAR(...)`` accepts a task whose agents get
@@ -36,7 +38,7 @@ from pettingzoo import ParallelEnv
 
 from sb3_mattar.common.batched import BatchedParallelEnv
 from sb3_mattar.common.layout import EntityLayout
-from sb3_mattar.common.validation import NonFiniteError, check_finite_array, check_mask
+from sb3_mattar.common.validation import NonFiniteError, check_finite_array, check_mask, check_scalar, scalar_value
 
 REWARD_TOLERANCE = 1e-6
 
@@ -129,6 +131,8 @@ class TeamEnv(gym.Env):
         self._live: list[str] = []
         self._has_masks = False
         self._mask_source: str | None = None
+        # each agent's observation shape when first seen: a later change would reorder its flattened values
+        self._obs_shapes: dict[str, tuple[int, ...]] = {}
 
     # -- construction checks --------------------------------------------------------------------
     def _check_has_state(self) -> None:
@@ -339,12 +343,19 @@ class TeamEnv(gym.Env):
                 continue
             o = obs[agent]
             agent_mask = self._agent_mask(agent, o, infos.get(agent, {}))
-            o = np.asarray(o["observation"] if isinstance(o, dict) else o, dtype=np.float32).reshape(-1)
+            o = np.asarray(o["observation"] if isinstance(o, dict) else o, dtype=np.float32)
             if o.size != layout.obs_dim:
                 raise TaskContractError(
                     f"observation of agent {agent!r} has width {o.size} but the entity layout declares {layout.obs_dim}"
                 )
-            team[i] = o
+            first = self._obs_shapes.setdefault(agent, o.shape)
+            if o.shape != first:
+                raise TaskContractError(
+                    f"{self._name()}: observation of agent {agent!r} has shape {o.shape} at step {self._t}, but shape "
+                    f"{first} when TeamEnv first saw it: its values are read in row-major order, so a reshaped or "
+                    "transposed observation would put other values in the layout's slots. Return one shape throughout"
+                )
+            team[i] = o.reshape(-1)
             if agent_mask is None:
                 mask[i] = 1
             else:
@@ -377,14 +388,18 @@ class TeamEnv(gym.Env):
                 f"reward (got rewards for {sorted(rewards)})"
             )
         self._check_agents(rewards, f"the rewards of step {self._t}")
-        values = np.array([rewards[a] for a in self._live], dtype=np.float64)
+        scalars = [scalar_value(rewards[a]) for a in self._live]
+        if None in scalars:
+            agent = self._live[scalars.index(None)]
+            check_scalar(rewards[agent], f"{self._name()}: the reward of agent {agent!r} at step {self._t}", TaskContractError)
+        values = np.array(scalars, dtype=np.float64)
         if values.size == 0:
             return 0.0
         if not np.isfinite(values).all():
-            found = {a: float(rewards[a]) for a in self._live}
+            found = dict(zip(self._live, values.tolist(), strict=True))
             raise NonFiniteError(f"{self._name()}: rewards of step {self._t} are not finite: {found}")
         if values.max() - values.min() > REWARD_TOLERANCE * (1.0 + np.abs(values).max()):
-            found = {a: float(rewards[a]) for a in self._live if a in rewards}
+            found = dict(zip(self._live, values.tolist(), strict=True))
             raise TaskContractError(
                 f"agents received different rewards {found}: TeamEnv expects a cooperative task where every agent "
                 "gets the same team reward"

@@ -86,6 +86,97 @@ def check_finite_array(x: np.ndarray, where: str, agent_axis: int | None = None,
     raise NonFiniteError(f"{where}{who} is {value} (at index {index}): data must be finite")
 
 
+def check_array(value: Any, where: str, shape: tuple[int, ...], kinds: str, exc: type = ValueError) -> np.ndarray:
+    """``value`` if it is a numpy array of ``shape``, with a dtype of one of the ``kinds`` (numpy's
+    ``dtype.kind`` letters: ``"f"`` float, ``"iu"`` integer, ``"b"`` bool) and finite values.
+
+    :param where: the field, e.g. ``"task 'x': saved env state 't'"``.
+    :raise exc: naming ``where`` and what was expected.
+    """
+    if not isinstance(value, np.ndarray):
+        raise exc(f"{where} is a {type(value).__name__}, expected an array of shape {shape}")
+    if value.shape != shape:
+        raise exc(f"{where} has shape {value.shape}, expected {shape}")
+    if value.dtype.kind not in kinds:
+        names = " or ".join(_KIND_NAMES[k] for k in kinds)
+        raise exc(f"{where} has dtype {value.dtype}, expected {names} values")
+    if not all_finite(value):
+        index, bad = first_bad(value)
+        raise exc(f"{where} is {bad} at index {index}: values must be finite")
+    return value
+
+
+_KIND_NAMES = {"f": "float", "i": "integer", "u": "unsigned integer", "b": "bool"}
+
+
+def check_recurrent_state(
+    state: Any, where: str, shape: tuple[int, ...], hidden_dim: int, n_actions: int | None, exc: type = ValueError
+) -> np.ndarray:
+    """``state`` as a float32 array of ``shape`` if it is a recurrent state the agent network can have produced.
+
+    The last axis holds the GRU state (``hidden_dim`` values) and, with the previous-action input
+    (``n_actions`` not None), the previous action's code: 0 at an episode's start, else the action + 1.
+    A GRU state starts at zeros and each step mixes it with a tanh output, so every value lies in
+    [-1, 1]; a value outside (1e30, say) was not produced by the network and would be read as
+    garbage, and a code outside ``[0, n_actions]`` would index past the action embedding.
+
+    :param where: what the state is, e.g. ``"predict's state"``.
+    :raise exc: naming ``where``, the expected shape and the values allowed.
+    """
+    width = f"{hidden_dim} GRU values" + ("" if n_actions is None else " then the previous action code")
+    expected = f"shape {shape} ([..., agents, state_dim]: {width})"
+    try:
+        array = np.asarray(state) if isinstance(state, (np.ndarray, list, tuple)) else None
+    except ValueError:  # a ragged list
+        array = None
+    if array is None or array.dtype.kind not in "fiu":
+        raise exc(f"{where} is a {type(state).__name__}, expected a float array of {expected}")
+    if array.shape != shape:
+        raise exc(f"{where} has shape {array.shape}, expected {expected}")
+    array = array.astype(np.float32, copy=True)
+    if not all_finite(array):
+        index, bad = first_bad(array)
+        raise exc(f"{where} is {bad} at index {index}: a recurrent state is finite")
+    gru = array[..., :hidden_dim]
+    # 1e-5: float32 rounding of the GRU's convex combination of values in [-1, 1]
+    if gru.size and np.abs(gru).max() > 1.0 + 1e-5:
+        index = tuple(int(i) for i in np.unravel_index(np.abs(gru).argmax(), gru.shape))
+        raise exc(f"{where} holds {float(gru[index]):g} at index {index}: GRU state values lie in [-1, 1]")
+    if n_actions is not None:
+        codes = array[..., hidden_dim]
+        bad = (codes < 0) | (codes > n_actions) | (codes != np.round(codes))
+        if bad.any():
+            index = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise exc(
+                f"{where} holds previous action code {float(codes[index]):g} at index {(*index, hidden_dim)}: "
+                f"codes are whole numbers in [0, {n_actions}] (0 at an episode's start, else the action + 1)"
+            )
+    return array
+
+
+def scalar_value(value: Any) -> float | None:
+    """``value`` as a float if it is a real number (bools included) or a numpy array of one such number, else None."""
+    if isinstance(value, (bool, int, float, np.bool_, np.integer, np.floating)):
+        return float(value)
+    if isinstance(value, np.ndarray) and value.size == 1 and value.dtype.kind in "biuf":
+        return float(value.reshape(()))
+    return None
+
+
+def check_scalar(value: Any, where: str, exc: type = ValueError) -> float:
+    """``value`` as a float (see :func:`scalar_value`); otherwise raise ``exc`` naming ``where`` and what was found."""
+    x = scalar_value(value)
+    if x is not None:
+        return x
+    if isinstance(value, np.ndarray):
+        found = f"an array of shape {value.shape} and dtype {value.dtype}"
+    elif isinstance(value, str):
+        found = f"the string {value!r}"
+    else:
+        found = repr(value) if value is None else f"a {type(value).__name__}"
+    raise exc(f"{where} is {found}: expected a real number (an int, a float, or a numpy array holding one number)")
+
+
 def check_finite_loss(value: float, what: str, where: str) -> None:
     """Raise :class:`NonFiniteError` if a loss is NaN / infinite, before it is back-propagated."""
     if math.isfinite(value):

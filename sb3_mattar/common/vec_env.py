@@ -27,6 +27,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvO
 from sb3_mattar.common.batched import BatchedParallelEnv, BatchedTaskCore
 from sb3_mattar.common.layout import EntityLayout
 from sb3_mattar.common.team_env import TaskContractError, TeamEnv, flat_layout, is_team_space, team_spaces
+from sb3_mattar.common.validation import check_array
 
 
 class TeamVecEnv(VecEnv):
@@ -167,11 +168,24 @@ class TeamVecEnv(VecEnv):
         return {"core": core, "returns": self._returns.copy(), "lengths": self._lengths.copy(), "seeds": seeds}
 
     def set_state(self, state: dict[str, Any]) -> None:
-        """Continue the running episodes :meth:`get_state` saved (same task and number of copies)."""
+        """Continue the running episodes :meth:`get_state` saved (same task and number of copies).
+
+        Every field is checked before anything is assigned (ValueError naming the field).
+        """
+        returns = check_array(state["returns"], "saved env state 'returns'", self._returns.shape, "f")
+        lengths = check_array(state["lengths"], "saved env state 'lengths'", self._lengths.shape, "iu")
+        if lengths.min() < 0 or lengths.max() > self.core.episode_limit:
+            raise ValueError(
+                f"saved env state 'lengths' (episode lengths so far) {lengths.tolist()} is outside "
+                f"[0, {self.core.episode_limit}]"
+            )
+        seeds = state["seeds"]
+        if not isinstance(seeds, list) or len(seeds) != self.num_envs or not all(s is None or type(s) is int for s in seeds):
+            raise ValueError(f"saved env state 'seeds' must be a list of {self.num_envs} ints or None, got {seeds!r:.200}")
         self.core.set_state(state["core"])
-        self._returns[:] = np.asarray(state["returns"])
-        self._lengths[:] = np.asarray(state["lengths"])
-        self._seeds = [None if s is None else int(s) for s in state["seeds"]]
+        self._returns[:] = returns
+        self._lengths[:] = lengths
+        self._seeds = [None if s is None else int(s) for s in seeds]
         self._mask = self.core.action_mask()
 
     # -- helpers --------------------------------------------------------------------------------

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import pathlib
+import pickle
 from collections.abc import Iterable
 from typing import Any, ClassVar, TypeVar
 
@@ -23,12 +24,13 @@ from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout
+from sb3_mattar.common.serialization import atomic_path, model_save_path, remove_stale_temps
 from sb3_mattar.common.tasks import make_task_vec_env
 from sb3_mattar.common.utils import check_n_threads, with_torch_threads
 from sb3_mattar.common.validation import check_finite_array, check_int
 from sb3_mattar.mattar import evaluation
 from sb3_mattar.mattar.policies import PINPolicy
-from sb3_mattar.mattar.saving import PLAIN_KEY, encode_save_data, safe_load_arguments
+from sb3_mattar.mattar.saving import PLAIN_KEY, encode_save_data, safe_load_arguments, unsafe_weights_error
 from sb3_mattar.mattar.task_registry import (
     TaskInfo,
     check_task_layout,
@@ -279,7 +281,10 @@ class TeamAlgorithm(BaseAlgorithm):
         """Save the model in SB3's zip format with this package's fields as plain JSON data (no pickle;
         :mod:`sb3_mattar.mattar.saving` says how SB3's own fields are kept readable for SB3's tools).
 
-        :param path: file or file-like object.
+        A path is written atomically: to a temporary file in the same folder, then moved into place,
+        so a process killed mid-save leaves the previous file whole.
+
+        :param path: file (``.zip`` added when it has no suffix, as SB3 does) or file-like object (written directly).
         :param exclude: attributes not to save, besides the default ones.
         :param include: attributes to save even though they are excluded by default.
         """
@@ -287,7 +292,11 @@ class TeamAlgorithm(BaseAlgorithm):
         state_dicts, torch_variables = self._get_torch_save_params()
         excluded |= {name.split(".")[0] for name in state_dicts + torch_variables}
         data = encode_save_data(self, {k: v for k, v in self.__dict__.items() if k not in excluded})
-        save_to_zip_file(path, data=data, params=self.get_parameters(), pytorch_variables={})
+        if not isinstance(path, (str, pathlib.Path)):
+            save_to_zip_file(path, data=data, params=self.get_parameters(), pytorch_variables={})
+            return
+        with atomic_path(model_save_path(path)) as tmp, open(tmp, "wb") as file:
+            save_to_zip_file(file, data=data, params=self.get_parameters(), pytorch_variables={})
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -312,7 +321,8 @@ class TeamAlgorithm(BaseAlgorithm):
         refused (:class:`~sb3_mattar.mattar.saving.UnsafeModelFileError`, naming the fields) unless
         ``custom_objects`` gives their values or ``allow_pickle=True`` says the file is trusted
         (files of the first release need it: save them again to convert them). Weights are read with
-        ``torch.load(weights_only=True)``; the hyperparameters are validated.
+        ``torch.load(weights_only=True)`` (a member it refuses raises ``UnsafeModelFileError`` naming it);
+        the hyperparameters are validated. Temporary files that killed saves left next to ``path`` are removed.
 
         :param path: the model file (or a file-like object).
         :param env: the training tasks to train on further (None: prediction, evaluation, adapt).
@@ -323,10 +333,18 @@ class TeamAlgorithm(BaseAlgorithm):
         :param allow_pickle: unpickle the fields that have no plain form; only for files you trust.
         :param kwargs: attributes to set on the loaded model (as SB3's ``load``).
         """
+        if isinstance(path, (str, pathlib.Path)):
+            # what killed saves left next to the file (SB3 reads path, else path + ".zip")
+            remove_stale_temps(path)
+            remove_stale_temps(f"{path}.zip")
         safe_objects = safe_load_arguments(cls, path, custom_objects, allow_pickle, kwargs)
-        model = super().load(
-            path, env=None, device=device, custom_objects=safe_objects, print_system_info=print_system_info, **kwargs
-        )
+        try:
+            model = super().load(
+                path, env=None, device=device, custom_objects=safe_objects, print_system_info=print_system_info, **kwargs
+            )
+        except pickle.UnpicklingError as e:
+            # torch's message advises weights_only=False, the one wrong thing to do with an unknown file
+            raise unsafe_weights_error(path, e) from None
         model.__dict__.pop(PLAIN_KEY, None)
         model._after_load()
         if env is not None:

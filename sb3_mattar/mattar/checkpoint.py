@@ -46,10 +46,12 @@ from sb3_mattar.common.serialization import (
     global_rng_states,
     is_zip,
     read_tree,
+    remove_stale_temps,
     set_global_rng_states,
     with_suffix,
     write_tree,
 )
+from sb3_mattar.common.validation import check_array, check_mask, check_recurrent_state
 from sb3_mattar.mattar.buffers import EpisodeBuffer
 from sb3_mattar.mattar.transitions import TransitionData
 
@@ -190,6 +192,8 @@ def save_buffers(model: MATTAR, path: Any) -> None:
 def load_buffers(model: MATTAR, path: Any) -> None:
     """Load buffers :func:`save_buffers` wrote into the training tasks with the same ids (checked, never unpickled)."""
     what = f"replay buffer file {path}" if isinstance(path, (str, pathlib.Path)) else "replay buffer file"
+    if isinstance(path, (str, pathlib.Path)):
+        remove_stale_temps(path)
     if isinstance(path, (str, pathlib.Path)) and not is_zip(path):
         raise CheckpointError(
             f"{what} is not a MATTAR buffer archive (a zip of JSON and .npy arrays). Buffers written by earlier versions "
@@ -265,7 +269,8 @@ def save_checkpoint(model: MATTAR, path: str | pathlib.Path, extra: dict[str, An
         "extra": extra,
     }
     with atomic_path(path) as tmp:
-        model.save(tmp)
+        with open(tmp, "wb") as file:  # a file object: model.save writes it directly, not through a second temp file
+            model.save(file)
         with zipfile.ZipFile(tmp, "a") as archive:
             write_tree(archive, _CHECKPOINT_PREFIX, tree)
     return path
@@ -354,12 +359,25 @@ def _restore_runner(model: MATTAR, runner: TaskRunner, entry: dict[str, Any], k:
     can_continue = running is not None and callable(set_state) and entry["n_envs"] == runner.vec_env.num_envs
     restore_buffer(runner.buffer, entry["buffer"], task_id, exact=True)
     if can_continue:
-        set_state(running["env"])
-        runner.last_obs = _checked_obs(running["last_obs"], runner, task_id)
-        hidden = np.asarray(running["hidden"], dtype=np.float32)
-        expected = tuple(model.policy.agent_net.initial_state(runner.vec_env.num_envs * runner.info.layout.n_agents).shape)
-        if hidden.shape != expected:
-            raise CheckpointError(f"task {task_id!r}: saved GRU state has shape {hidden.shape}, expected {expected}")
+        # every field is checked before the env or the runner changes
+        last_obs = _checked_obs(running["last_obs"], runner, task_id)
+        net, layout = model.policy.agent_net, runner.info.layout
+        expected = tuple(net.initial_state(runner.vec_env.num_envs * layout.n_agents).shape)
+        hidden = check_recurrent_state(
+            running["hidden"],
+            f"task {task_id!r}: saved GRU state",
+            expected,
+            net.hidden_dim,
+            layout.n_actions if net.last_action else None,
+            CheckpointError,
+        )
+        try:
+            set_state(running["env"])
+        except ValueError as e:
+            raise CheckpointError(f"task {task_id!r}: {e}") from e
+        except (KeyError, TypeError) as e:
+            raise CheckpointError(f"task {task_id!r}: the saved env state is malformed ({type(e).__name__}: {e})") from e
+        runner.last_obs = last_obs
         runner.hidden = th.as_tensor(hidden, device=model.device)
         return
     if running is not None:
@@ -377,13 +395,10 @@ def _restore_runner(model: MATTAR, runner: TaskRunner, entry: dict[str, Any], k:
 def _checked_obs(obs: dict[str, Any], runner: TaskRunner, task_id: str) -> dict[str, np.ndarray]:
     space = runner.vec_env.observation_space
     out = {}
-    for key in ("obs", "state", "action_mask"):
-        value = obs.get(key)
+    for key, kinds in (("obs", "f"), ("state", "f"), ("action_mask", "biu")):
         expected = (runner.vec_env.num_envs, *space[key].shape)
-        if not isinstance(value, np.ndarray) or value.shape != expected:
-            shape = getattr(value, "shape", None)
-            raise CheckpointError(f"task {task_id!r}: saved observation {key!r} has shape {shape}, expected {expected}")
-        out[key] = value
+        out[key] = check_array(obs.get(key), f"task {task_id!r}: saved observation {key!r}", expected, kinds, CheckpointError)
+    check_mask(out["action_mask"], f"task {task_id!r}: saved observation 'action_mask'", exc=CheckpointError)
     return out
 
 

@@ -11,7 +11,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout
 from sb3_mattar.common.tasks import get_layout, task_id_of
-from sb3_mattar.common.validation import check_finite_array, check_mask
+from sb3_mattar.common.validation import check_finite_array, check_mask, check_recurrent_state
 
 if TYPE_CHECKING:
     from sb3_mattar.mattar.mattar import MATTAR
@@ -32,6 +32,8 @@ def act(
     ``deterministic=False`` explores with the model's ``exploration_final_eps``.
     """
     n = obs.shape[0]
+    if state is not None:
+        state = checked_state(state, n, layout, model)
     hidden = hidden_from_state(state, n, layout.n_agents, model.policy.agent_net.state_dim, episode_start, model.device)
     actions, hidden = model.policy.act(
         th.as_tensor(obs, dtype=th.float32, device=model.device),
@@ -60,6 +62,17 @@ def checked_mask(obs: np.ndarray, action_mask: Any, layout: EntityLayout, task_i
     return mask.astype(bool)
 
 
+def checked_state(state: Any, n: int, layout: EntityLayout, model: MATTAR) -> np.ndarray:
+    """``predict``'s recurrent ``state`` for ``n`` teams: ``[n, n_agents, state_dim]`` (``[n_agents, state_dim]``
+    for one team), finite, with values the agent network can produce."""
+    net = model.policy.agent_net
+    shape = (n, layout.n_agents, net.state_dim)
+    if n == 1 and isinstance(state, np.ndarray) and state.shape == shape[1:]:
+        state = state[None]
+    where = "state (the recurrent state the previous predict call returned, None at an episode's start)"
+    return check_recurrent_state(state, where, shape, net.hidden_dim, layout.n_actions if net.last_action else None)
+
+
 def checked_z(z: Any, dim: int) -> np.ndarray:
     """A task representation given by the caller: shape ``(dim,)``, finite."""
     z = np.asarray(z, dtype=np.float32)
@@ -82,9 +95,7 @@ def hidden_from_state(
     if state is None:
         hidden = np.zeros((n, n_agents, hidden_dim), dtype=np.float32)
     else:
-        hidden = np.array(state, dtype=np.float32).reshape(-1, n_agents, hidden_dim)
-        if hidden.shape[0] != n:
-            raise ValueError(f"state holds {hidden.shape[0]} GRU states but the observation {n} teams")
+        hidden = np.array(state, dtype=np.float32).reshape(n, n_agents, hidden_dim)
     if episode_start is not None:
         hidden[np.asarray(episode_start, dtype=bool).reshape(-1)] = 0.0
     return th.as_tensor(hidden, device=device).reshape(1, n * n_agents, hidden_dim)

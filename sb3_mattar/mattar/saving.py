@@ -20,7 +20,8 @@ that is not JSON: loading such a field runs whatever code the file's author put 
   it in ``custom_objects`` or trusts the file (``allow_pickle=True``).
 
 The network weights are ``.pth`` members read by ``torch.load(weights_only=True)``, torch's
-restricted unpickler that only builds tensors and plain containers.
+restricted unpickler that only builds tensors and plain containers; a member it refuses stops the
+load with :class:`UnsafeModelFileError` naming the member.
 
 Classes named in a file (VecEnv class, optimizer and activation classes in ``policy_kwargs``) are
 only looked up in modules that are already imported and must subclass the expected base
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import pickle
 import zipfile
 from collections import deque
 from typing import TYPE_CHECKING, Any
@@ -163,6 +165,32 @@ def read_raw_data(path: str | pathlib.Path | Any) -> dict[str, Any]:
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: 'data' is not a JSON object")
     return raw
+
+
+def unsafe_weights_error(path: Any, error: Exception) -> UnsafeModelFileError:
+    """The error for a model file whose ``.pth`` member ``torch.load(weights_only=True)`` refused (``error``):
+    it names the member and what torch found, without torch's advice to unpickle the file."""
+    member = "a .pth member"
+    if isinstance(path, (str, pathlib.Path)) and not pathlib.Path(path).exists():
+        path = pathlib.Path(f"{path}.zip")
+    if hasattr(path, "seek"):
+        path.seek(0)
+    with zipfile.ZipFile(path) as archive:
+        for name in (n for n in archive.namelist() if n.endswith(".pth")):
+            try:
+                with archive.open(name) as f:
+                    th.load(f, map_location="cpu", weights_only=True)
+            except pickle.UnpicklingError:
+                member = repr(name)
+                break
+    # torch's text: "Weights only load failed. <advice> ... WeightsUnpickler error: <what> <link>"
+    found = str(error).partition("WeightsUnpickler error:")[2].split("Check the documentation")[0].strip()
+    found = f" ({found})" if found else ""
+    return UnsafeModelFileError(
+        f"{path}: {member} is not plain network weights: torch.load(weights_only=True) refused it{found}. MATTAR.save "
+        "writes only tensors there, so the file is damaged or was altered, and it is not loaded. Use a copy of the "
+        "model from a source you trust, or save the model again"
+    )
 
 
 def _is_pickle(value: Any) -> bool:
