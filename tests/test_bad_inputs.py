@@ -350,6 +350,50 @@ def test_predict_rejects_a_mask_without_available_action(trained):
         trained.predict(obs, task_id=TASK)
 
 
+def _with(index, value):
+    def change(state):
+        state = state.copy()
+        state[index] = value
+        return state
+
+    return change
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda s: np.zeros((5, 5, 5)), r"has shape \(5, 5, 5\), expected shape \(2, 2, 65\) \(.*agents, state_dim\]: 64 GRU"),
+        (lambda s: s[0, 0], r"has shape \(65,\), expected shape \(2, 2, 65\)"),
+        (lambda s: "zeros", r"state \(the recurrent state the previous predict call returned.*\) is a str"),
+        (_with((1, 0, 3), np.nan), r"state \(.*\) is nan at index \(1, 0, 3\): a recurrent state is finite"),
+        (_with((1, 0, 3), 1e30), r"holds 1e\+30 at index \(1, 0, 3\): GRU state values lie in \[-1, 1\]"),
+        (_with((0, 1, 64), 1e30), r"previous action code 1e\+30 at index \(0, 1, 64\): codes are whole numbers in \[0, 5\]"),
+        (_with((0, 1, 64), 2.5), r"previous action code 2.5 at index \(0, 1, 64\)"),
+    ],
+)
+def test_predict_checks_the_recurrent_state(trained, change, message):
+    obs = trained.get_task_env(TASK).reset()
+    _, state = trained.predict(obs, task_id=TASK, deterministic=False)
+    assert state.shape == (2, 2, 65)
+    trained.predict(obs, state=state, task_id=TASK)  # the state predict returns is accepted
+    before, steps, rng = snapshot(trained), trained.num_timesteps, trained._rng.bit_generator.state
+    with pytest.raises(ValueError, match=message):
+        trained.predict(obs, state=change(state), task_id=TASK, deterministic=False)
+    assert_unchanged(trained, before)
+    assert trained.num_timesteps == steps and trained._rng.bit_generator.state == rng
+
+
+def test_reward_that_is_not_a_number_stops_learn_before_anything_changes():
+    from tests.test_team_env import RewardEnv
+
+    model = MATTAR("PINPolicy", TeamEnv(RewardEnv("1.0")), **{**NO_REP, "n_envs": 1})
+    before = snapshot(model)
+    with pytest.raises(TaskContractError, match=r"task 'tiny': the reward of agent 'agent_1' at step 1 is the string '1.0'"):
+        model.learn(10)
+    assert_unchanged(model, before)
+    assert model.num_timesteps == 0 and model._n_updates == 0
+
+
 def test_register_task_rejects_non_finite_z(trained):
     layout = trained.get_task(TASK).layout
     with pytest.raises(NonFiniteError, match="z of task 'new' is nan"):

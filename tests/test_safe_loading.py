@@ -90,6 +90,39 @@ def test_pickled_package_field_is_refused(saved, tmp_path):
     assert not marker.exists()
 
 
+def rewrite_member(src, dst, member: str, content: bytes) -> None:
+    """Copy a model zip with one member's bytes replaced."""
+    with zipfile.ZipFile(src) as a, zipfile.ZipFile(dst, "w") as b:
+        for name in a.namelist():
+            b.writestr(name, content if name == member else a.read(name))
+
+
+@pytest.mark.parametrize(
+    ("member", "content", "found"),
+    [
+        ("policy.pth", b"not a torch file", r"\w"),
+        ("policy.optimizer.pth", pickle.dumps(Payload("MARKER"), protocol=2), r"[^)]*GLOBAL posix.system"),
+    ],
+)
+def test_weights_that_torch_refuses_give_our_error_without_advice_to_unpickle(saved, tmp_path, member, content, found):
+    """torch's own error suggests weights_only=False, which would run a crafted file's code."""
+    import traceback
+
+    from sb3_mattar import UnsafeModelFileError as exported
+
+    _, path = saved
+    marker, crafted = tmp_path / "ran", tmp_path / "crafted.zip"
+    rewrite_member(path, crafted, member, content.replace(b"MARKER", str(marker).encode()))
+    with pytest.raises(exported, match=rf"{crafted}: '{member}' is not plain network weights: .*\({found}") as error:
+        MATTAR.load(crafted)
+    shown = "".join(traceback.format_exception(error.value))
+    assert "weights_only=False" not in shown and "weights_only` set to `False" not in shown
+    assert "trust" in str(error.value) and not marker.exists()
+    # a file object names the same member
+    with open(crafted, "rb") as file, pytest.raises(UnsafeModelFileError, match=f"'{member}' is not plain network weights"):
+        MATTAR.load(file)
+
+
 def test_pickled_sb3_fields_are_rebuilt_not_unpickled(saved, tmp_path):
     model, path = saved
     marker, crafted = tmp_path / "ran", tmp_path / "crafted.zip"

@@ -101,6 +101,32 @@ class TinyEnv(ParallelEnv):
         return np.full(4, self.t, np.float32)
 
 
+class RewardEnv(TinyEnv):
+    """agent_1 gets ``reward`` at every step (agent_0 gets 1.0)."""
+
+    def __init__(self, reward: Any, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.reward = reward
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        obs, rewards, terms, truncs, infos = super().step(actions)
+        return obs, {**rewards, "agent_1": self.reward}, terms, truncs, infos
+
+
+class ReshapingEnv(TinyEnv):
+    """agent_1's observation of width 6 comes as shape (2, 3) from step ``at`` on."""
+
+    def __init__(self, at: int = 2) -> None:
+        super().__init__(obs_width=6)
+        self.at = at
+
+    def _obs(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        obs, infos = super()._obs()
+        if self.t >= self.at and "agent_1" in obs:
+            obs["agent_1"] = obs["agent_1"].reshape(2, 3)
+        return obs, infos
+
+
 class NoStateEnv(TinyEnv):
     state = ParallelEnv.state
 
@@ -246,6 +272,46 @@ def test_error_different_rewards():
     env = TeamEnv(TinyEnv(unequal_rewards=True), layout=tiny_layout(own=2))
     env.reset()
     with pytest.raises(TaskContractError, match=r"agents received different rewards \{'agent_0': 2.0, 'agent_1': 1.0\}"):
+        env.step([0, 0])
+
+
+@pytest.mark.parametrize("reward", [np.array([1.0]), np.array([[1]], dtype=np.int32), np.array(1.0), np.float32(1.0), 1, True])
+def test_a_reward_of_one_number_is_that_number(reward):
+    env = TeamEnv(RewardEnv(reward), layout=tiny_layout(own=2))
+    env.reset()
+    _, team_reward, *_ = env.step([0, 0])
+    assert type(team_reward) is float and team_reward == 1.0
+
+
+@pytest.mark.parametrize(
+    ("reward", "found"),
+    [
+        (np.array([1.0, 1.0]), r"an array of shape \(2,\) and dtype float64"),
+        (np.array([]), r"an array of shape \(0,\) and dtype float64"),
+        ("1.0", r"the string '1.0'"),
+        (None, "None"),
+        ([1.0], "a list"),
+        (np.array(["1.0"]), r"an array of shape \(1,\) and dtype <U3"),
+    ],
+)
+def test_error_reward_is_not_a_number(reward, found):
+    env = TeamEnv(RewardEnv(reward), layout=tiny_layout(own=2))
+    env.reset()
+    env.parallel_env.reward = 1.0
+    env.step([0, 0])
+    env.parallel_env.reward = reward
+    expected = rf"task 'tiny': the reward of agent 'agent_1' at step 2 is {found}: expected a real number"
+    with pytest.raises(TaskContractError, match=expected):
+        env.step([0, 0])
+
+
+def test_error_observation_reshaped_mid_episode():
+    """Documented in docs/guide/custom_env.md: an observation keeps its shape, or its flattened values would move."""
+    env = TeamEnv(ReshapingEnv(at=2), layout=tiny_layout(own=5))
+    obs, _ = env.reset()
+    env.step([0, 0])
+    expected = r"task 'tiny': observation of agent 'agent_1' has shape \(2, 3\) at step 2, but shape \(6,\) when"
+    with pytest.raises(TaskContractError, match=expected):
         env.step([0, 0])
 
 

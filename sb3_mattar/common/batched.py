@@ -120,7 +120,8 @@ class BatchedTaskCore(ABC):
             try:
                 generators.append(generator_from_state(saved))
             except (TypeError, KeyError, ValueError) as e:
-                raise ValueError(f"saved env state 'rngs'[{i}] is not a numpy random generator state ({type(e).__name__}: {e})") from e
+                what = f"{type(e).__name__}: {e}"
+                raise ValueError(f"saved env state 'rngs'[{i}] is not a numpy random generator state ({what})") from e
         for name, value in values.items():
             getattr(self, name)[...] = value
         self.t[...] = t

@@ -183,9 +183,13 @@ def unsafe_weights_error(path: Any, error: Exception) -> UnsafeModelFileError:
             except pickle.UnpicklingError:
                 member = repr(name)
                 break
-    # torch's text: "Weights only load failed. <advice> ... WeightsUnpickler error: <what> <link>"
-    found = str(error).partition("WeightsUnpickler error:")[2].split("Check the documentation")[0].strip()
-    found = f" ({found})" if found else ""
+    # what torch found, without its paragraphs of advice (weights_only=False, allow-listing the global, the docs)
+    found = ""
+    for paragraph in str(error).split("\n\n"):
+        paragraph = paragraph.replace("WeightsUnpickler error:", "").strip()
+        if paragraph and "weights_only" not in paragraph and not paragraph.startswith("Check the documentation"):
+            found = f" ({paragraph.split('. ')[0].rstrip('.')[:200]})"
+            break
     return UnsafeModelFileError(
         f"{path}: {member} is not plain network weights: torch.load(weights_only=True) refused it{found}. MATTAR.save "
         "writes only tensors there, so the file is damaged or was altered, and it is not loaded. Use a copy of the "
