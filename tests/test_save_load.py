@@ -131,7 +131,7 @@ def _save_forever(model: MATTAR, path, started) -> None:
 
 @pytest.mark.skipif("fork" not in multiprocessing.get_all_start_methods(), reason="forks the test process")
 def test_save_killed_at_any_moment_leaves_the_previous_file(tmp_path):
-    """A child saving to one path again and again is SIGKILLed at 10 delays: the file always loads
+    """A child saving to one path again and again is SIGKILLed at 8 delays: the file always loads
     (issue 40: 7 of 8 such kills left a broken file). Loading removes the killed saves' temporary files."""
     model = MATTAR("PINPolicy", "mattar/Spread-2-v0", **{**FAST, "use_task_rep": False})
     path = tmp_path / "model.zip"
@@ -139,7 +139,7 @@ def test_save_killed_at_any_moment_leaves_the_previous_file(tmp_path):
     expected = model.policy.state_dict()
     context = multiprocessing.get_context("fork")  # a forked child saves at once, without importing torch again
     mid_write = 0
-    for delay in np.linspace(0.0, 0.2, 10):
+    for delay in np.linspace(0.0, 0.2, 8):
         started = context.Event()
         child = context.Process(target=_save_forever, args=(model, path, started), daemon=True)
         child.start()

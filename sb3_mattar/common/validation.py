@@ -138,8 +138,9 @@ def check_recurrent_state(
         index, bad = first_bad(array)
         raise exc(f"{where} is {bad} at index {index}: a recurrent state is finite")
     gru = array[..., :hidden_dim]
-    # 1e-5: float32 rounding of the GRU's convex combination of values in [-1, 1]
-    if gru.size and np.abs(gru).max() > 1.0 + 1e-5:
+    # float32 rounding of the GRU's convex combination can push a value past 1 by about one ulp (1e-7) a step;
+    # 1e-3 leaves room for thousands of steps and still refuses anything the network cannot have produced
+    if gru.size and np.abs(gru).max() > 1.0 + 1e-3:
         index = tuple(int(i) for i in np.unravel_index(np.abs(gru).argmax(), gru.shape))
         raise exc(f"{where} holds {float(gru[index]):g} at index {index}: GRU state values lie in [-1, 1]")
     if n_actions is not None:
