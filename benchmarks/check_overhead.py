@@ -1,6 +1,6 @@
 """Cost of the input checks during training: the share of ``learn()`` time spent inside them.
 
-The checks (issue 15) are: the action-mask values of every vectorised step, the finished
+The checks are: the action-mask values of every vectorised step, the finished
 episode's observations / states / rewards / masks before it is stored, and the TD loss and
 gradient norm of every update before the optimizer step. This script wraps each check in a timer
 and runs ``learn()``, once collecting only (a batch larger than the buffer will hold: no update)

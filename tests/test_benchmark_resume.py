@@ -1,4 +1,4 @@
-"""A benchmark run killed mid-training and started again ends as the uninterrupted run does (issue 14)."""
+"""A benchmark run killed mid-training and started again ends as the uninterrupted run does."""
 
 from __future__ import annotations
 
