@@ -99,6 +99,70 @@ def _contiguous_split(parts: tuple) -> tuple:
     return tuple({k: v.contiguous() for k, v in p.items()} if isinstance(p, dict) else p.contiguous() for p in parts)
 
 
+# rows per chunk of :class:`_PooledAttention`: a chunk's embeddings ``[rows, N, E]`` stay near 1 MB, in cache
+_CHUNK_BYTES = 1 << 20
+
+
+class _PooledAttention(th.autograd.Function):
+    """Attention of query rows over their own embedded entities, pooled, without keeping the embeddings.
+
+    For row ``r``: ``e_rj = ReLU(W x_rj)``, ``a_rh = softmax_j(qk_rh . e_rj)`` over the present tokens (zero
+    elsewhere, and everywhere when none is present), outputs ``pooled_rh = sum_j a_rhj e_rj`` and ``mass_rh =
+    sum_j a_rhj``. The embeddings ``[R, N, E]`` are the largest tensors of an update and each row reads only
+    its own, so rows go in chunks that stay in cache, and the backward pass recomputes each chunk's
+    embeddings (a product of width ``K``, the few token features) instead of storing and re-reading them.
+    Only the attention weights ``[R, H, N]`` are kept. The same function as the eager composition
+    (``tests/test_fused_attention.py`` checks values and gradients against a plain one).
+    """
+
+    @staticmethod
+    def forward(ctx, tokens: th.Tensor, weight: th.Tensor, qk: th.Tensor, present: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        # tokens [R, N, K] (with the bias columns, EntityEmbedding.augmented), weight [E, K], qk [R, H, E], present [R, N]
+        rows, n_tokens, _ = tokens.shape
+        chunk = max(1, _CHUNK_BYTES // max(1, n_tokens * weight.shape[0] * tokens.element_size()))
+        weights = qk.new_empty(rows, qk.shape[1], n_tokens)
+        pooled = qk.new_empty(qk.shape)
+        absent = ~present.unsqueeze(1)
+        for start in range(0, rows, chunk):
+            part = slice(start, start + chunk)
+            emb = th.matmul(tokens[part], weight.T).relu_()
+            scores = th.bmm(qk[part], emb.transpose(1, 2)).masked_fill_(absent[part], MASKED_LOGIT)
+            a = scores.sub_(scores.amax(-1, keepdim=True)).exp_()
+            a.div_(a.sum(-1, keepdim=True)).masked_fill_(absent[part], 0.0)
+            weights[part] = a
+            th.bmm(a, emb, out=pooled[part])
+        ctx.save_for_backward(tokens, weight, qk, weights)
+        ctx.chunk = chunk
+        return pooled, weights.sum(-1)
+
+    @staticmethod
+    @th.autograd.function.once_differentiable
+    def backward(ctx, grad_pooled: th.Tensor, grad_mass: th.Tensor) -> tuple[th.Tensor | None, ...]:
+        tokens, weight, qk, weights = ctx.saved_tensors
+        rows, n_tokens, width = tokens.shape
+        grad_pooled = grad_pooled.contiguous()
+        grad_weight_t = weight.new_zeros(width, weight.shape[0])  # [K, E]: the fast product orientation
+        grad_qk = th.empty_like(qk) if ctx.needs_input_grad[2] else None
+        grad_tokens = th.empty_like(tokens) if ctx.needs_input_grad[0] else None
+        for start in range(0, rows, ctx.chunk):
+            part = slice(start, start + ctx.chunk)
+            x = tokens[part]
+            emb = th.matmul(x, weight.T).relu_()
+            a, g_pooled = weights[part], grad_pooled[part]
+            # through pooled = a @ emb and mass = sum(a), then the softmax (zero weight: zero gradient)
+            g_a = th.bmm(g_pooled, emb.transpose(1, 2)).add_(grad_mass[part].unsqueeze(-1))
+            g_scores = g_a.sub_((a * g_a).sum(-1, keepdim=True)).mul_(a)
+            if grad_qk is not None:
+                th.bmm(g_scores, emb, out=grad_qk[part])
+            # both uses of emb in one product: a^T g_pooled + g_scores^T qk, then through the ReLU
+            g_emb = th.bmm(th.cat([a, g_scores], 1).transpose(1, 2), th.cat([g_pooled, qk[part]], 1))
+            g_emb.masked_fill_(emb == 0, 0.0)
+            grad_weight_t.addmm_(x.reshape(-1, width).T, g_emb.view(-1, g_emb.shape[-1]))
+            if grad_tokens is not None:
+                th.matmul(g_emb, weight, out=grad_tokens[part])
+        return grad_tokens, grad_weight_t.T, grad_qk, None
+
+
 class EntityEmbedding(nn.Module):
     """Per-type entity embeddings ``e_j = ReLU(W^g x_j + b^g)`` for every token ``x_j`` of type ``g``.
 
@@ -120,6 +184,43 @@ class EntityEmbedding(nn.Module):
         emb = th.relu(th.cat([self.embed[module_key(g.name)](tokens[g.name]) for g in groups], dim=-2))
         present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1)
         return emb, present
+
+    def augmented(self, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...]) -> tuple[th.Tensor, th.Tensor]:
+        """Every type's layer as one: ``(x [..., N, K], W [E, K])`` with ``ReLU(x @ W.T)`` = :meth:`forward`'s embeddings.
+
+        Token ``j`` of type ``g`` holds its features in the columns of ``W^g`` and a 1 in the column of ``b^g``,
+        zeros elsewhere: one product embeds every token, with no per-type outputs to concatenate.
+        """
+        layers = [self.embed[module_key(g.name)] for g in groups]
+        weight = th.cat([layer.weight for layer in layers] + [layer.bias.unsqueeze(1) for layer in layers], dim=1)
+        first = next(iter(tokens.values()))
+        x = first.new_zeros(*first.shape[:-2], sum(g.count for g in groups), weight.shape[1])
+        row, col = 0, 0
+        for i, g in enumerate(groups):
+            x[..., row : row + g.count, col : col + g.width] = tokens[g.name]
+            x[..., row : row + g.count, sum(h.width for h in groups) + i] = 1.0
+            row, col = row + g.count, col + g.width
+        return x, weight
+
+    def attend(
+        self, tokens: dict[str, th.Tensor], groups: tuple[EntityGroup, ...], qk: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Attention of each row's queries over that row's embedded tokens, pooled: ``(pooled [..., H, E], mass [..., H])``.
+
+        ``pooled = a @ emb`` and ``mass = a.sum(-1)`` with ``a = EntityAttention.weights(qk, *forward(tokens))``,
+        without materialising the embeddings (:class:`_PooledAttention`).
+
+        :param tokens: ``{type: [..., N_g, w_g]}``.
+        :param groups: the types, in token order.
+        :param qk: ``[..., H, E]`` query rows in embedding space (:meth:`EntityAttention.query_key_map`).
+        """
+        x, weight = self.augmented(tokens, groups)
+        present = th.cat([_present(tokens[g.name]) for g in groups], dim=-1)
+        lead = qk.shape[:-2]
+        pooled, mass = _PooledAttention.apply(
+            x.reshape(-1, *x.shape[-2:]), weight, qk.reshape(-1, *qk.shape[-2:]), present.reshape(-1, present.shape[-1])
+        )
+        return pooled.view(*lead, *pooled.shape[1:]), mass.view(*lead, mass.shape[-1])
 
 
 def _group_slice(groups: tuple[EntityGroup, ...], name: str) -> slice:
@@ -327,14 +428,12 @@ class AgentNetwork(nn.Module):
         e_own = th.relu(e_own)
         z_seq = z[:, None, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T and agents
         x = self.gru_in.parts[0](e_own)
-        emb = None
         if self.has_entities:
-            emb, present = self.entities(groups, layout.obs_groups)  # [B, T, n, N, E]
             qk = nn.functional.linear(e_own, *self.attention.query_key_map()).view(b, t, n, self.n_heads, -1)
-            weights = self.attention.weights(qk, emb, present)  # [B, T, n, H, N]
+            pooled, mass = self.entities.attend(groups, layout.obs_groups, qk)  # [B, T, n, H, E], [B, T, n, H]
             # h feeds only gru_in: its value maps fold into gru_in's weight (one product at E per head)
             w_h, c_h = self.attention.folded_output(self.gru_in.parts[1].weight)
-            x = x + nn.functional.linear((weights @ emb).flatten(-2), w_h) + nn.functional.linear(weights.sum(-1), c_h)
+            x = x + nn.functional.linear(pooled.flatten(-2), w_h) + nn.functional.linear(mass, c_h)
         if z_seq is not None:
             x = x + self.gru_in.parts[2](z_seq)
         x = th.relu(x)
@@ -342,10 +441,12 @@ class AgentNetwork(nn.Module):
         # [B, T, n, H] -> [T, B * n, H]; the output goes back as a view [B, T, n, H]
         x = x.transpose(0, 1).reshape(t, b * n, self.hidden_dim)
         out, hidden = self.gru(x, hidden)
-        g = out.view(t, b, n, self.hidden_dim).transpose(0, 1)
+        # contiguous for the heads: nn.Linear on the transposed view would fall back to a batched product
+        g = out.view(t, b, n, self.hidden_dim).transpose(0, 1).contiguous()
         q = self.basic_head(g, z_seq)
         if self.target_group is not None and layout.n_targets > 0:
-            e_tgt = emb[..., _group_slice(layout.obs_groups, self.target_group), :]
+            # the targets' embeddings (the attention never holds them all: _PooledAttention)
+            e_tgt = th.relu(self.entities.embed[module_key(self.target_group)](groups[self.target_group]))
             z_tgt = z_seq.unsqueeze(-2) if z_seq is not None else None
             q_tgt = self.target_head(e_tgt, g.unsqueeze(-2), z_tgt).squeeze(-1)
             q = th.cat([q, q_tgt], dim=-1)
@@ -425,7 +526,8 @@ class AttentionMixer(nn.Module):
         row = (row / row.sum(-1, keepdim=True).clamp(min=1.0)).view(b, t, n_tokens, 1, 1)
         mean_weights = (weights.view(b, t, n_tokens, self.n_heads, n_tokens) * row).sum(2)  # [B, T, H, N]
         h_state = self.attention.outputs(mean_weights @ emb, mean_weights.sum(-1))
-        return h_state, emb[..., _group_slice(groups, self.agent_group), :]
+        # contiguous for hyper_w1 (see _contiguous_split)
+        return h_state, emb[..., _group_slice(groups, self.agent_group), :].contiguous()
 
 
 _GLOBAL = "_global"
