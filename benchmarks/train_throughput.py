@@ -10,10 +10,13 @@ were measured on) and ``mattar/Spread-4-v0``.
     python benchmarks/train_throughput.py --steps 20000 --threads 1
     python benchmarks/train_throughput.py --threads 1 --compare-with /tmp/base --rounds 3
     python benchmarks/train_throughput.py --tasks --source-sets spread gather   # only the four-source sets
+    python benchmarks/train_throughput.py --tasks --source-sets spread --paper --steps 0 --compare-with /tmp/base --rounds 3
 
 The four-source sets (Spread and Gather 2/4/7/9, the paper's Tables 4 and 5) report ms per update on each
 task's own batch (the default ``update_schedule="per_task"``), ms per summed update (``"summed"``: a batch of
-every source) and env-steps/s in ``learn()`` at 1 and 0.25 updates per episode.
+every source), ms per acting step of ``n_envs`` teams (``T = 1``) and env-steps/s in ``learn()`` at 1 and 0.25
+updates per episode (``--steps 0`` skips it). ``--paper`` uses the paper profile's settings of each family
+(Spread: batches capped at 128 agent-episodes, gamma 0.95, lr 1e-3) instead of batches of 32 episodes.
 
 ``--compare-with DIR`` runs the same measurement on another copy of the package (``DIR`` holds its
 ``sb3_mattar/``, e.g. ``git archive HEAD~3 sb3_mattar | tar -x -C DIR``) in subprocesses that
@@ -35,6 +38,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import torch as th
 from _common import save_json  # noqa: E402  (the benchmarks folder)
 
@@ -95,13 +99,26 @@ def measure(task: str, threads: int, steps: int, n_envs: int, n_updates: int, se
     }
 
 
-def measure_sources(family: str, threads: int, steps: int, n_envs: int, n_updates: int, seed: int = 0) -> dict:
+def _paper_family_kwargs(family: str) -> dict:
+    """The paper profile's settings of ``family`` (e.g. Spread's gamma, learning rate and batch cap), less its schedule."""
+    from sb3_mattar.benchmark.profiles import PROFILES
+
+    kwargs = PROFILES["paper"].family_kwargs.get(family, {})
+    return {k: v for k, v in kwargs.items() if k in ("gamma", "learning_rate", "batch_agents")}
+
+
+def measure_sources(
+    family: str, threads: int, steps: int, n_envs: int, n_updates: int, seed: int = 0, paper: bool = False
+) -> dict:
     """The four-source workload: ms per update on each task's own batch (``update_schedule="per_task"``),
-    ms per summed update (one batch of every source), and env-steps/s in ``learn()`` at 1 and 0.25 updates
-    per episode. No phase 1 (``use_task_rep=False``): it is not what this measures."""
+    ms per summed update (one batch of every source), ms per acting step of ``n_envs`` teams, and env-steps/s
+    in ``learn()`` at 1 and 0.25 updates per episode (skipped when ``steps`` is 0). No phase 1
+    (``use_task_rep=False``): it is not what this measures. ``paper``: the paper profile's settings of the
+    family (Spread: batches capped at 128 agent-episodes), else batches of 32 episodes."""
     th.set_num_threads(threads)
     tasks = SOURCE_SETS[family]
-    out: dict = {"family": family, "tasks": tasks, "torch_threads": threads, "n_envs": n_envs}
+    extra = _paper_family_kwargs(family) if paper else {}
+    out: dict = {"family": family, "tasks": tasks, "torch_threads": threads, "n_envs": n_envs, "settings": extra}
     # fill every buffer past one batch without updating (a vanishing replay ratio owes no update yet)
     model = MATTAR(
         "PINPolicy",
@@ -113,21 +130,28 @@ def measure_sources(family: str, threads: int, steps: int, n_envs: int, n_update
         gradient_steps=1e-6,
         seed=seed,
         n_threads=threads,
+        **extra,
     )
     limit = max(model.get_task(t).episode_limit for t in tasks)
     model.learn(40 * len(tasks) * limit)
-    per_task = {}
+    batch_size = None if paper else 32
+    per_task, cpu_per_task, acting = {}, {}, {}
     for task in tasks:
-        model.train(1, batch_size=32, task_ids=[task])
-        start = time.perf_counter()
-        model.train(n_updates, batch_size=32, task_ids=[task])
+        model.train(1, batch_size=batch_size, task_ids=[task])
+        start, cpu_start = time.perf_counter(), time.thread_time()
+        model.train(n_updates, batch_size=batch_size, task_ids=[task])
         per_task[task] = round((time.perf_counter() - start) / n_updates * 1000, 1)
+        # the thread's own CPU time: with one torch thread, what a shared machine's waits do not inflate
+        cpu_per_task[task] = round((time.thread_time() - cpu_start) / n_updates * 1000, 1)
+        acting[task] = _ms_per_act(model, task, n_envs)
     start = time.perf_counter()
-    model.train(max(1, n_updates // 4), batch_size=32)
+    model.train(max(1, n_updates // 4), batch_size=batch_size)
     out["ms_per_update_per_task"] = per_task
     out["ms_per_update_mean_over_tasks"] = round(sum(per_task.values()) / len(per_task), 1)
     out["ms_per_summed_update"] = round((time.perf_counter() - start) / max(1, n_updates // 4) * 1000, 1)
-    for ratio in (1.0, 0.25):
+    out["cpu_ms_per_update_per_task"] = cpu_per_task
+    out["ms_per_act_per_task"] = acting
+    for ratio in (1.0, 0.25) if steps else ():
         model.gradient_steps = ratio
         before_steps, before_updates = model.num_timesteps, model._n_updates
         start = time.perf_counter()
@@ -139,6 +163,34 @@ def measure_sources(family: str, threads: int, steps: int, n_envs: int, n_update
             "seconds": round(elapsed, 1),
         }
     return out
+
+
+def _ms_per_act(model: MATTAR, task: str, n_envs: int, calls: int = 200) -> float:
+    """ms per acting step (``T = 1``) of ``n_envs`` teams of ``task`` on observations of its first step."""
+    runner = model._runner(task)
+    layout = runner.info.layout
+    batch = runner.buffer.sample(n_envs, np.random.default_rng(0))
+    obs, avail = batch.obs[:, 0].contiguous(), batch.avail[:, 0].contiguous()
+    hidden = model.policy.agent_net.initial_state(n_envs * layout.n_agents)
+    model.policy.act(obs, avail, layout, None, hidden)
+    start = time.perf_counter()
+    for _ in range(calls):
+        model.policy.act(obs, avail, layout, None, hidden)
+    return round((time.perf_counter() - start) / calls * 1000, 3)
+
+
+def sources_elsewhere(package_dir: str, family: str, threads: int, args: argparse.Namespace) -> dict:
+    """``measure_sources`` in a subprocess that imports ``sb3_mattar`` from ``package_dir``."""
+    code = (
+        "import json, sys; sys.path.insert(0, sys.argv[1]); sys.path.insert(1, sys.argv[2]); "
+        "import train_throughput as tt; a = sys.argv[3:]; "
+        "print(json.dumps(tt.measure_sources(a[0], *map(int, a[1:5]), paper=a[5] == '1')))"
+    )
+    here = os.path.dirname(os.path.abspath(__file__))
+    n_updates = max(2, args.updates // 10)
+    argv = [package_dir, here, family, str(threads), str(args.steps), str(args.n_envs), str(n_updates), str(int(args.paper))]
+    out = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def measure_elsewhere(package_dir: str, task: str, threads: int, args: argparse.Namespace) -> dict:
@@ -175,6 +227,9 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--updates", type=int, default=50, help="updates timed alone for ms per update")
     parser.add_argument("--compare-with", default=None, help="folder holding another copy of sb3_mattar/ (the baseline)")
     parser.add_argument("--rounds", type=int, default=1, help="alternating rounds with --compare-with")
+    parser.add_argument(
+        "--paper", action="store_true", help="four-source sets at the paper profile's family settings (Spread: batch cap)"
+    )
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "train_throughput.json"))
     return parser
 
@@ -206,27 +261,56 @@ def single_tasks(args: argparse.Namespace) -> tuple[list[dict], list[dict]]:
     return results, comparisons
 
 
-def source_sets(args: argparse.Namespace) -> list[dict]:
-    """The four-source sets: ms per per-task and per summed update, and learn()'s env steps per second."""
-    measured = []
+def source_sets(args: argparse.Namespace) -> tuple[list[dict], list[dict]]:
+    """The four-source sets: ms per per-task and per summed update, and learn()'s env steps per second; with
+    ``--compare-with`` alternating with the baseline, and the ratios of the per-update times."""
+    measured, comparisons = [], []
     for family in args.source_sets:
         for threads in args.threads:
-            r = measure_sources(family, threads, args.steps, args.n_envs, max(2, args.updates // 10))
-            measured.append(r)
-            print(
-                f"{family} 2/4/7/9 threads={threads}: {r['ms_per_update_per_task']} ms per per-task update "
-                f"(mean {r['ms_per_update_mean_over_tasks']}), {r['ms_per_summed_update']} ms per summed update; "
-                f"learn(): {r['learn_gradient_steps_1.0']['env_steps_per_s']} env-steps/s at 1 update/episode, "
-                f"{r['learn_gradient_steps_0.25']['env_steps_per_s']} at 0.25",
-                flush=True,
-            )
-    return measured
+            for _ in range(args.rounds if args.compare_with else 1):
+                base = sources_elsewhere(args.compare_with, family, threads, args) if args.compare_with else None
+                r = measure_sources(family, threads, args.steps, args.n_envs, max(2, args.updates // 10), paper=args.paper)
+                measured.append(r)
+                if base is not None:
+                    speedup = {
+                        k: round(base["ms_per_update_per_task"][k] / v, 3) for k, v in r["ms_per_update_per_task"].items()
+                    }
+                    cpu = r["cpu_ms_per_update_per_task"]
+                    cpu_speedup = {k: round(base["cpu_ms_per_update_per_task"][k] / v, 3) for k, v in cpu.items()}
+                    act = {k: round(base["ms_per_act_per_task"][k] / v, 3) for k, v in r["ms_per_act_per_task"].items()}
+                    comparisons.append(
+                        {
+                            "family": family,
+                            "torch_threads": threads,
+                            "baseline": base,
+                            "this": r,
+                            "speedup_update_per_task": speedup,
+                            "speedup_update_cpu_time_per_task": cpu_speedup,
+                            "speedup_act_per_task": act,
+                            "load_avg": os.getloadavg() if hasattr(os, "getloadavg") else None,
+                        }
+                    )
+                    print(f"baseline {family}: {base['ms_per_update_per_task']} ms per per-task update", flush=True)
+                    print(f"          speedup per update: {speedup} (thread CPU time: {cpu_speedup}); per acting step: {act}")
+                learned = (
+                    f"; learn(): {r['learn_gradient_steps_1.0']['env_steps_per_s']} env-steps/s at 1 update/episode, "
+                    f"{r['learn_gradient_steps_0.25']['env_steps_per_s']} at 0.25"
+                    if args.steps
+                    else ""
+                )
+                print(
+                    f"{family} 2/4/7/9 threads={threads}: {r['ms_per_update_per_task']} ms per per-task update "
+                    f"(mean {r['ms_per_update_mean_over_tasks']}), {r['ms_per_summed_update']} ms per summed update, "
+                    f"{r['ms_per_act_per_task']} ms per acting step{learned}",
+                    flush=True,
+                )
+    return measured, comparisons
 
 
 def main() -> None:
     args = make_parser().parse_args()
     results, comparisons = single_tasks(args)
-    sets = source_sets(args)
+    sets, set_comparisons = source_sets(args)
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     payload = {
         "benchmark": "train_throughput",
@@ -236,9 +320,11 @@ def main() -> None:
         "results": results,
         "source_sets": sets,
     }
-    if comparisons:
+    if comparisons or set_comparisons:
         payload["baseline"] = args.compare_with
         payload["comparisons"] = comparisons
+        payload["source_set_comparisons"] = set_comparisons
+    payload["command"] = " ".join(["python benchmarks/train_throughput.py", *sys.argv[1:]])
     save_json(payload, args.out)
 
 

@@ -149,8 +149,9 @@ class _PooledAttention(th.autograd.Function):
             x = tokens[part]
             emb = th.matmul(x, weight.T).relu_()
             a, g_pooled = weights[part], grad_pooled[part]
-            # through pooled = a @ emb and mass = sum(a), then the softmax (zero weight: zero gradient)
-            g_a = th.bmm(g_pooled, emb.transpose(1, 2)).add_(grad_mass[part].unsqueeze(-1))
+            # through pooled = a @ emb, then the softmax (zero weight: zero gradient); mass = sum(a) is 1, or 0
+            # when nothing is present, whatever the scores: nothing flows back from it
+            g_a = th.bmm(g_pooled, emb.transpose(1, 2))
             g_scores = g_a.sub_((a * g_a).sum(-1, keepdim=True)).mul_(a)
             if grad_qk is not None:
                 th.bmm(g_scores, emb, out=grad_qk[part])
@@ -430,7 +431,13 @@ class AgentNetwork(nn.Module):
         x = self.gru_in.parts[0](e_own)
         if self.has_entities:
             qk = nn.functional.linear(e_own, *self.attention.query_key_map()).view(b, t, n, self.n_heads, -1)
-            pooled, mass = self.entities.attend(groups, layout.obs_groups, qk)  # [B, T, n, H, E], [B, T, n, H]
+            n_tokens = sum(g.count for g in layout.obs_groups)
+            if b * t * n * n_tokens * qk.shape[-1] * qk.element_size() > _CHUNK_BYTES:
+                pooled, mass = self.entities.attend(groups, layout.obs_groups, qk)  # [B, T, n, H, E], [B, T, n, H]
+            else:  # a few rows (acting): the embeddings fit in cache as they are, one product each is cheaper
+                emb, present = self.entities(groups, layout.obs_groups)  # [B, T, n, N, E]
+                weights = self.attention.weights(qk, emb, present)  # [B, T, n, H, N]
+                pooled, mass = weights @ emb, weights.sum(-1)
             # h feeds only gru_in: its value maps fold into gru_in's weight (one product at E per head)
             w_h, c_h = self.attention.folded_output(self.gru_in.parts[1].weight)
             x = x + nn.functional.linear(pooled.flatten(-2), w_h) + nn.functional.linear(mass, c_h)
