@@ -41,13 +41,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_mattar.common.layout import EntityLayout
 from sb3_mattar.common.serialization import (
     atomic_path,
-    generator_from_state,
-    generator_state,
-    global_rng_states,
     is_zip,
     read_tree,
     remove_stale_temps,
-    set_global_rng_states,
     with_suffix,
     write_tree,
 )
@@ -56,7 +52,6 @@ from sb3_mattar.mattar.buffers import EpisodeBuffer
 from sb3_mattar.mattar.transitions import TransitionData
 
 if TYPE_CHECKING:
-    from sb3_mattar.mattar.mattar import MATTAR
     from sb3_mattar.mattar.rollout import TaskRunner
 
 CHECKPOINT_FORMAT = "sb3_mattar-checkpoint"
@@ -179,18 +174,18 @@ def read_buffers(archive: zipfile.ZipFile, prefix: str, what: str) -> list[dict[
     return tree["tasks"]
 
 
-def save_buffers(model: MATTAR, path: Any) -> None:
-    """Every training task's episode buffer in one zip of JSON metadata and ``.npy`` arrays."""
+def write_buffer_file(path: Any, runners: dict[str, TaskRunner]) -> None:
+    """Every training task's episode buffer in one zip of JSON metadata and ``.npy`` arrays (atomically to a path)."""
     if isinstance(path, (str, pathlib.Path)):
         with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w") as archive:
-            write_buffers(archive, _BUFFERS_PREFIX, model._runners, with_staging=False)
+            write_buffers(archive, _BUFFERS_PREFIX, runners, with_staging=False)
     else:
         with zipfile.ZipFile(path, "w") as archive:
-            write_buffers(archive, _BUFFERS_PREFIX, model._runners, with_staging=False)
+            write_buffers(archive, _BUFFERS_PREFIX, runners, with_staging=False)
 
 
-def load_buffers(model: MATTAR, path: Any) -> None:
-    """Load buffers :func:`save_buffers` wrote into the training tasks with the same ids (checked, never unpickled)."""
+def read_buffer_file(path: Any) -> list[dict[str, Any]]:
+    """The task entries of a :func:`write_buffer_file` archive (checked, never unpickled)."""
     what = f"replay buffer file {path}" if isinstance(path, (str, pathlib.Path)) else "replay buffer file"
     if isinstance(path, (str, pathlib.Path)):
         remove_stale_temps(path)
@@ -204,13 +199,7 @@ def load_buffers(model: MATTAR, path: Any) -> None:
     except zipfile.BadZipFile as e:
         raise CheckpointError(f"{what} is not a zip archive: {e}") from e
     with archive:
-        tasks = read_buffers(archive, _BUFFERS_PREFIX, what)
-    for entry in tasks:
-        task_id = entry["task_id"]
-        if task_id not in model._runners:
-            warnings.warn(f"replay buffer of task {task_id!r} skipped: it is not a training task of this model", stacklevel=3)
-            continue
-        restore_buffer(model._runners[task_id].buffer, entry["buffer"], task_id)
+        return read_buffers(archive, _BUFFERS_PREFIX, what)
 
 
 def _check_format(tree: Any, expected: str, what: str) -> None:
@@ -223,7 +212,7 @@ def _check_format(tree: Any, expected: str, what: str) -> None:
 
 
 # -- checkpoints ----------------------------------------------------------------------------------
-def _runner_state(runner: TaskRunner) -> dict[str, Any]:
+def runner_state(runner: TaskRunner) -> dict[str, Any]:
     running = None
     get_state = getattr(runner.vec_env, "get_state", None)
     env_state = get_state() if runner.last_obs is not None and callable(get_state) else None
@@ -241,7 +230,7 @@ def _runner_state(runner: TaskRunner) -> dict[str, Any]:
     }
 
 
-def _episode_infos(buffer: deque | None) -> list[Any]:
+def episode_infos(buffer: deque | None) -> list[Any]:
     plain = []
     for item in buffer or ():
         if isinstance(item, dict):
@@ -251,28 +240,20 @@ def _episode_infos(buffer: deque | None) -> list[Any]:
     return plain
 
 
-def save_checkpoint(model: MATTAR, path: str | pathlib.Path, extra: dict[str, Any] | None = None) -> pathlib.Path:
-    """Write ``model`` and its run state to ``path`` (``.zip`` added when it has no suffix), atomically.
+def write_checkpoint_file(path: str | pathlib.Path, save_model: Callable[[Any], None], tree: dict[str, Any]) -> pathlib.Path:
+    """Write a checkpoint atomically: the model as ``save_model(file)`` writes it, then the run state ``tree``.
 
-    :param extra: JSON-able data of the caller's (e.g. a learning curve), returned by :func:`load_checkpoint`.
+    :param path: the file (``.zip`` added when it has no suffix).
+    :param save_model: writes the model into an open binary file (the model's ``save``).
+    :param tree: the run state (JSON and arrays), without ``format`` and ``version``.
     :return: the path written.
     """
     path = with_suffix(path)
-    tree = {
-        "format": CHECKPOINT_FORMAT,
-        "version": FORMAT_VERSION,
-        "tasks": [_runner_state(r) for r in model._runners.values()],
-        "ep_info_buffer": _episode_infos(model.ep_info_buffer),
-        "ep_success_buffer": _episode_infos(model.ep_success_buffer),
-        "rng": {"model": generator_state(model._rng), **global_rng_states()},
-        "source_data": {k: _transition_state(d) for k, d in getattr(model, "_source_data", {}).items()},
-        "extra": extra,
-    }
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as file:  # a file object: model.save writes it directly, not through a second temp file
-            model.save(file)
+        with open(tmp, "wb") as file:  # a file object: the model is written directly, not through a second temp file
+            save_model(file)
         with zipfile.ZipFile(tmp, "a") as archive:
-            write_tree(archive, _CHECKPOINT_PREFIX, tree)
+            write_tree(archive, _CHECKPOINT_PREFIX, {"format": CHECKPOINT_FORMAT, "version": FORMAT_VERSION, **tree})
     return path
 
 
@@ -311,41 +292,15 @@ def read_checkpoint_extra(path: str | pathlib.Path) -> dict[str, Any] | None:
     return tree.get("extra")
 
 
-def load_checkpoint(
-    cls: type[MATTAR], path: str | pathlib.Path, env: Any = None, device: th.device | str = "auto", **kwargs: Any
-) -> MATTAR:
-    """Rebuild a model from :func:`save_checkpoint`'s file so that ``learn`` continues the run.
+def restore_runner(runner: TaskRunner, entry: dict[str, Any], agent_net: Any, device: th.device, seed: int) -> None:
+    """Put a task's saved counters, statistics, buffer and running episodes back into ``runner``.
 
-    :param env: the training tasks (default: rebuilt from their ids, which works for ``mattar/`` and gymnasium ids).
-    :param kwargs: passed to :meth:`MATTAR.load`.
+    :param runner: the task's runner, with its VecEnv and an empty buffer.
+    :param entry: the task's entry of the checkpoint (:func:`runner_state`).
+    :param agent_net: the policy's agent network (the GRU state's shape and value range).
+    :param device: where the GRU state goes.
+    :param seed: seeds new episodes when the envs cannot restore their running ones.
     """
-    path = with_suffix(path)
-    tree = read_checkpoint(path)
-    task_ids = [entry["task_id"] for entry in tree["tasks"]]
-    if env is None:
-        env = _rebuild_tasks(task_ids, path)
-    model = cls.load(path, env=env, device=device, **kwargs)
-    if sorted(model._runners) != sorted(task_ids):
-        raise CheckpointError(
-            f"checkpoint {path} trains on tasks {task_ids}, but env= gives {list(model._runners)}: pass the same tasks"
-        )
-    # round-robin order is part of the run
-    model._runners = {task_id: model._runners[task_id] for task_id in task_ids}
-    for k, entry in enumerate(tree["tasks"]):
-        _restore_runner(model, model._runners[entry["task_id"]], entry, k)
-    first = next(iter(model._runners.values()))
-    model.env, model._last_obs = first.vec_env, first.last_obs
-    window = model._stats_window_size
-    model.ep_info_buffer = deque(tree["ep_info_buffer"], maxlen=window)
-    model.ep_success_buffer = deque(tree["ep_success_buffer"], maxlen=window)
-    model._rng = generator_from_state(tree["rng"]["model"])
-    set_global_rng_states(tree["rng"])
-    model._source_data = {k: _transition_from_state(d) for k, d in tree["source_data"].items()}
-    model.checkpoint_extra = tree.get("extra")
-    return model
-
-
-def _restore_runner(model: MATTAR, runner: TaskRunner, entry: dict[str, Any], k: int) -> None:
     task_id = entry["task_id"]
     for name, value in entry["counters"].items():
         current = getattr(runner, name, None)
@@ -361,7 +316,7 @@ def _restore_runner(model: MATTAR, runner: TaskRunner, entry: dict[str, Any], k:
     if can_continue:
         # every field is checked before the env or the runner changes
         last_obs = _checked_obs(running["last_obs"], runner, task_id)
-        net, layout = model.policy.agent_net, runner.info.layout
+        net, layout = agent_net, runner.info.layout
         expected = tuple(net.initial_state(runner.vec_env.num_envs * layout.n_agents).shape)
         hidden = check_recurrent_state(
             running["hidden"],
@@ -378,7 +333,7 @@ def _restore_runner(model: MATTAR, runner: TaskRunner, entry: dict[str, Any], k:
         except (KeyError, TypeError) as e:
             raise CheckpointError(f"task {task_id!r}: the saved env state is malformed ({type(e).__name__}: {e})") from e
         runner.last_obs = last_obs
-        runner.hidden = th.as_tensor(hidden, device=model.device)
+        runner.hidden = th.as_tensor(hidden, device=device)
         return
     if running is not None:
         warnings.warn(
@@ -386,9 +341,7 @@ def _restore_runner(model: MATTAR, runner: TaskRunner, entry: dict[str, Any], k:
             f"({type(runner.vec_env).__name__}); new episodes start",
             stacklevel=3,
         )
-    # new episodes from a seed of their own, so a resumed run does not replay the first episodes
-    seed = np.random.SeedSequence([model.seed or 0, model.num_timesteps, k]).generate_state(1)[0]
-    runner.vec_env.seed(int(seed))
+    runner.vec_env.seed(seed)
     runner.last_obs = None
 
 
@@ -402,18 +355,18 @@ def _checked_obs(obs: dict[str, Any], runner: TaskRunner, task_id: str) -> dict[
     return out
 
 
-def _transition_state(data: TransitionData) -> dict[str, Any]:
+def transition_state(data: TransitionData) -> dict[str, Any]:
     fields = {name: getattr(data, name) for name in TransitionData._FIELDS}
     return {**fields, "action_mask": data.action_mask, "layout": data.layout.to_dict(), "task_id": data.task_id}
 
 
-def _transition_from_state(state: dict[str, Any]) -> TransitionData:
+def transition_from_state(state: dict[str, Any]) -> TransitionData:
     fields = {name: state[name] for name in TransitionData._FIELDS}
     layout = EntityLayout.from_dict(state["layout"])
     return TransitionData(**fields, layout=layout, task_id=str(state["task_id"]), action_mask=state["action_mask"])
 
 
-def _rebuild_tasks(task_ids: list[str], path: pathlib.Path) -> list[str]:
+def rebuild_tasks(task_ids: list[str], path: pathlib.Path) -> list[str]:
     import gymnasium as gym
 
     unknown = [t for t in task_ids if t not in gym.registry]

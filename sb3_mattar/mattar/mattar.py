@@ -8,6 +8,7 @@ plus the task representations: phase 1 trains the representation explainer on th
 
 from __future__ import annotations
 
+import pathlib
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -19,6 +20,7 @@ from stable_baselines3.common.utils import configure_logger
 from sb3_mattar.common.tasks import get_layout, task_episode_limit, task_id_of
 from sb3_mattar.common.utils import with_torch_threads
 from sb3_mattar.common.validation import check_int, check_optional_dict
+from sb3_mattar.mattar.checkpoint import transition_from_state, transition_state
 from sb3_mattar.mattar.explainer import RepresentationExplainer
 from sb3_mattar.mattar.hyperparameters import full_group, validate_representation
 from sb3_mattar.mattar.multitask import MultiTaskValueDecomposition
@@ -346,3 +348,13 @@ class MATTAR(MultiTaskValueDecomposition):
     def _after_load(self) -> None:
         super()._after_load()
         self._source_data = {}
+
+    def _run_state(self, extra: dict[str, Any] | None) -> dict[str, Any]:
+        # phase 1's source samples: adapt's per-source errors after a resume need not collect them again
+        state = super()._run_state(extra)
+        state["source_data"] = {k: transition_state(d) for k, d in self._source_data.items()}
+        return state
+
+    def _restore_run_state(self, tree: dict[str, Any], path: pathlib.Path) -> None:
+        super()._restore_run_state(tree, path)
+        self._source_data = {k: transition_from_state(d) for k, d in tree["source_data"].items()}

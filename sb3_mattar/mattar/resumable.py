@@ -1,19 +1,41 @@
 """What makes the multi-task learner resumable, as public API: its buffers and full checkpoints.
 
-A mixin of :class:`~sb3_mattar.mattar.multitask.MultiTaskValueDecomposition`; the file formats and
-their checks are in :mod:`~sb3_mattar.mattar.checkpoint`.
+A mixin of :class:`~sb3_mattar.mattar.multitask.MultiTaskValueDecomposition`: what the run state holds and how
+it goes back into the learner are here; the file formats and their checks are in :mod:`~sb3_mattar.mattar.checkpoint`.
 """
 
 from __future__ import annotations
 
 import io
 import pathlib
+import warnings
+from collections import deque
 from typing import Any, TypeVar
 
+import numpy as np
 import torch as th
 
+from sb3_mattar.common.serialization import (
+    generator_from_state,
+    generator_state,
+    global_rng_states,
+    set_global_rng_states,
+    with_suffix,
+)
 from sb3_mattar.mattar.buffers import EpisodeBuffer
-from sb3_mattar.mattar.checkpoint import load_buffers, load_checkpoint, read_checkpoint_extra, save_buffers, save_checkpoint
+from sb3_mattar.mattar.checkpoint import (
+    CheckpointError,
+    episode_infos,
+    read_buffer_file,
+    read_checkpoint,
+    read_checkpoint_extra,
+    rebuild_tasks,
+    restore_buffer,
+    restore_runner,
+    runner_state,
+    write_buffer_file,
+    write_checkpoint_file,
+)
 
 SelfResumable = TypeVar("SelfResumable", bound="Resumable")
 
@@ -35,7 +57,7 @@ class Resumable:
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
         """Save every training task's finished episodes: one zip of JSON metadata and ``.npy`` arrays (no
         pickle), written atomically to a path (a temporary file in the same folder, then ``os.replace``)."""
-        save_buffers(self, path)
+        write_buffer_file(path, self._runners)
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
         """Load buffers saved by :meth:`save_replay_buffer` into the training tasks with the same ids.
@@ -46,7 +68,12 @@ class Resumable:
 
         :raise CheckpointError: (a ValueError) naming the task and field that does not fit.
         """
-        load_buffers(self, path)
+        for entry in read_buffer_file(path):
+            task_id = entry["task_id"]
+            if task_id not in self._runners:
+                warnings.warn(f"replay buffer of task {task_id!r} skipped: it is not a training task here", stacklevel=2)
+                continue
+            restore_buffer(self._runners[task_id].buffer, entry["buffer"], task_id)
 
     def save_checkpoint(self, path: str | pathlib.Path, extra: dict[str, Any] | None = None) -> pathlib.Path:
         """Save a checkpoint that :meth:`load_checkpoint` resumes exactly: the model (as :meth:`save`), every
@@ -61,7 +88,37 @@ class Resumable:
         :param extra: JSON-able data of the caller's, given back as ``model.checkpoint_extra`` on loading.
         :return: the path written.
         """
-        return save_checkpoint(self, path, extra)
+        return write_checkpoint_file(path, self.save, self._run_state(extra))
+
+    def _run_state(self, extra: dict[str, Any] | None) -> dict[str, Any]:
+        """What a checkpoint holds besides the model: every task's runner, the episode statistics, the random states."""
+        return {
+            "tasks": [runner_state(runner) for runner in self._runners.values()],
+            "ep_info_buffer": episode_infos(self.ep_info_buffer),
+            "ep_success_buffer": episode_infos(self.ep_success_buffer),
+            "rng": {"model": generator_state(self._rng), **global_rng_states()},
+            "extra": extra,
+        }
+
+    def _restore_run_state(self, tree: dict[str, Any], path: pathlib.Path) -> None:
+        """Put :meth:`_run_state`'s ``tree`` back, task by task in the checkpoint's round-robin order."""
+        task_ids = [entry["task_id"] for entry in tree["tasks"]]
+        if sorted(self._runners) != sorted(task_ids):
+            raise CheckpointError(
+                f"checkpoint {path} trains on tasks {task_ids}, but env= gives {list(self._runners)}: pass the same tasks"
+            )
+        self._runners = {task_id: self._runners[task_id] for task_id in task_ids}
+        for k, entry in enumerate(tree["tasks"]):
+            # new episodes (if the envs cannot restore theirs) from a seed of their own: a resume replays no episode
+            seed = int(np.random.SeedSequence([self.seed or 0, self.num_timesteps, k]).generate_state(1)[0])
+            restore_runner(self._runners[entry["task_id"]], entry, self.policy.agent_net, self.device, seed)
+        first = next(iter(self._runners.values()))
+        self.env, self._last_obs = first.vec_env, first.last_obs
+        self.ep_info_buffer = deque(tree["ep_info_buffer"], maxlen=self._stats_window_size)
+        self.ep_success_buffer = deque(tree["ep_success_buffer"], maxlen=self._stats_window_size)
+        self._rng = generator_from_state(tree["rng"]["model"])
+        set_global_rng_states(tree["rng"])
+        self.checkpoint_extra = tree.get("extra")
 
     @staticmethod
     def read_checkpoint_extra(path: str | pathlib.Path) -> dict[str, Any] | None:
@@ -86,4 +143,10 @@ class Resumable:
         :param device: torch device.
         :param kwargs: passed on to :meth:`load`.
         """
-        return load_checkpoint(cls, path, env=env, device=device, **kwargs)
+        path = with_suffix(path)
+        tree = read_checkpoint(path)
+        if env is None:
+            env = rebuild_tasks([entry["task_id"] for entry in tree["tasks"]], path)
+        model = cls.load(path, env=env, device=device, **kwargs)
+        model._restore_run_state(tree, path)
+        return model
