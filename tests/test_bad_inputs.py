@@ -444,7 +444,6 @@ def test_edited_hyperparameter_in_a_saved_file_is_refused(trained, tmp_path):
         ({"phase1_kwargs": {"lambda2": float("inf")}}, r"phase1_kwargs\['lambda2'\] must be a number >= 0"),
         ({"transfer_kwargs": {"lambda_loc": -0.5}}, r"transfer_kwargs\['lambda_loc'\] must be a number >= 0"),
         ({"phase1_kwargs": {"step": 10}}, r"phase1_kwargs has no setting \['step'\]; its settings are"),
-        ({"phase1_kwargs": None, "repr_steps": 0}, r"phase1_kwargs\['steps'\] must be an int >= 1"),
         ({"learning_rate": -1e-3}, r"learning_rate must be a number >= 0 \(or a schedule"),
         ({"learning_rate": "fast"}, r"learning_rate must be a number >= 0"),
         ({"transfer_kwargs": {"updates": 0}}, r"transfer_kwargs\['updates'\] must be an int >= 1"),

@@ -12,7 +12,7 @@ from stable_baselines3.common.logger import configure
 
 from sb3_mattar import MATTAR
 from sb3_mattar.common.utils import torch_threads
-from sb3_mattar.mattar import evaluation, phase1
+from sb3_mattar.mattar import phase1
 
 SOURCES = ["mattar/Spread-2-v0", "mattar/Spread-3-v0"]
 SMALL = {"n_envs": 2, "batch_size": 4, "buffer_size": 40, "phase1_kwargs": {"steps": 300, "updates": 12}, "seed": 0}
@@ -47,8 +47,8 @@ def test_library_work_uses_n_threads_and_restores_the_callers(two_threads, monke
     model.learn(100, callback=callback)
     assert callback.seen == {1} and th.get_num_threads() == 2
     seen = []
-    original = evaluation.run_episodes
-    monkeypatch.setattr(evaluation, "run_episodes", lambda *args: seen.append(th.get_num_threads()) or original(*args))
+    original = model._run_episodes
+    monkeypatch.setattr(model, "_run_episodes", lambda *args: seen.append(th.get_num_threads()) or original(*args))
     model.evaluate(SOURCES[0], n_episodes=2)
     assert seen == [1] and th.get_num_threads() == 2
     model.adapt("mattar/Spread-4-v0", steps=100, n_updates=2)

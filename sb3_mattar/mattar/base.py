@@ -25,10 +25,10 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mattar.common.layout import EntityLayout
 from sb3_mattar.common.serialization import atomic_path, model_save_path, remove_stale_temps
-from sb3_mattar.common.tasks import make_task_vec_env
+from sb3_mattar.common.tasks import get_layout, make_task_vec_env, task_id_of
 from sb3_mattar.common.utils import check_n_threads, with_torch_threads
 from sb3_mattar.common.validation import check_finite_array, check_int
-from sb3_mattar.mattar import evaluation
+from sb3_mattar.mattar.inputs import checked_mask, checked_state, checked_z, hidden_from_state
 from sb3_mattar.mattar.policies import PINPolicy
 from sb3_mattar.mattar.saving import PLAIN_KEY, encode_save_data, safe_load_arguments, unsafe_weights_error
 from sb3_mattar.mattar.task_registry import (
@@ -225,9 +225,9 @@ class TeamAlgorithm(BaseAlgorithm):
                 f"[..., {layout.n_agents}, {layout.obs_dim}]"
             )
         teams = obs.reshape(-1, layout.n_agents, layout.obs_dim)
-        mask = evaluation.checked_mask(teams, observation["action_mask"], layout, info.task_id)
-        z_used = self.task_z(info.task_id) if z is None else evaluation.checked_z(z, self.task_rep_dim)
-        actions, next_state = evaluation.act(self, teams, mask, state, episode_start, deterministic, layout, z_used)
+        mask = checked_mask(teams, observation["action_mask"], layout, info.task_id)
+        z_used = self.task_z(info.task_id) if z is None else checked_z(z, self.task_rep_dim)
+        actions, next_state = self._act(teams, mask, state, episode_start, deterministic, layout, z_used)
         return (actions if obs.ndim == 3 else actions[0]), next_state
 
     @with_torch_threads
@@ -258,15 +258,122 @@ class TeamAlgorithm(BaseAlgorithm):
         if n_envs is not None:
             check_int(n_envs, "n_envs", low=1, what="parallel copies")
         if not isinstance(env, (list, tuple)):
-            return evaluation.evaluate_task(self, env, n_episodes, deterministic, task_id, z, n_envs, seed)
+            return self._evaluate_task(env, n_episodes, deterministic, task_id, z, n_envs, seed)
         per_task = {}
         for k, task in enumerate(env):
-            result = evaluation.evaluate_task(
-                self, task, n_episodes, deterministic, None, z, n_envs, None if seed is None else seed + k
+            result = self._evaluate_task(
+                task, n_episodes, deterministic, None, z, n_envs, None if seed is None else seed + k
             )
             per_task[result.pop("task_id")] = result
         keys = ("success_rate", "mean_return", "mean_length")
         return {"per_task": per_task, **{k: float(np.mean([r[k] for r in per_task.values()])) for k in keys}}
+
+    def _act(
+        self,
+        obs: np.ndarray,
+        mask: np.ndarray,
+        state: np.ndarray | None,
+        episode_start: np.ndarray | None,
+        deterministic: bool,
+        layout: EntityLayout,
+        z: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Team actions for checked observations ``[N, n_agents, obs_dim]`` and masks, and the next GRU states.
+
+        ``deterministic=False`` explores with the model's ``exploration_final_eps``.
+        """
+        n = obs.shape[0]
+        if state is not None:
+            state = checked_state(state, n, layout, self.policy.agent_net)
+        hidden = hidden_from_state(state, n, layout.n_agents, self.policy.agent_net.state_dim, episode_start, self.device)
+        actions, hidden = self.policy.act(
+            th.as_tensor(obs, dtype=th.float32, device=self.device),
+            th.as_tensor(mask, device=self.device),
+            layout,
+            self._z_tensor(z, n),
+            hidden,
+            epsilon=0.0 if deterministic else self.exploration_final_eps,
+            rng=self._rng,
+        )
+        return actions, hidden.view(n, layout.n_agents, -1).cpu().numpy()
+
+    def _evaluate_task(
+        self,
+        env: Any,
+        n_episodes: int,
+        deterministic: bool,
+        task_id: str | None,
+        z: np.ndarray | None,
+        n_envs: int | None,
+        seed: int | None,
+    ) -> dict[str, Any]:
+        """:meth:`evaluate` on one task: its success rate, returns and lengths over ``n_episodes``."""
+        owned = not isinstance(env, VecEnv)
+        # an env instance gets copies when it can be rebuilt, else it runs alone
+        vec_env = self._make_vec_env(env, n_envs=n_envs or min(n_episodes, 8), seed=seed)
+        try:
+            task_id = task_id or task_id_of(env, vec_env, default="")
+            if z is None and not self.use_task_rep and task_id not in self.task_registry:
+                # without task representations any task of the family runs as it is: z is never read
+                z = np.zeros(self.task_rep_dim, dtype=np.float32)
+            if z is None:
+                self.get_task(task_id)
+            else:
+                task_id = task_id or None
+            returns, lengths, successes = self._run_episodes(vec_env, n_episodes, deterministic, task_id, z)
+        finally:
+            if owned:
+                vec_env.close()
+        return {
+            "task_id": task_id,
+            "success_rate": float(np.mean(successes)),
+            "mean_return": float(np.mean(returns)),
+            "std_return": float(np.std(returns)),
+            "mean_length": float(np.mean(lengths)),
+            "n_episodes": len(returns),
+        }
+
+    def _run_episodes(
+        self, vec_env: VecEnv, n_episodes: int, deterministic: bool, task_id: str | None, z: np.ndarray | None
+    ) -> tuple[list[float], list[int], list[float]]:
+        """Run ``n_episodes`` episodes (spread evenly over the copies); their returns, lengths and successes."""
+        layout = get_layout(vec_env)
+        if task_id in self.task_registry:
+            layout.check_compatible(self.model_layout, name=f"task {task_id!r}", other_name="the model")
+        elif z is None:
+            raise KeyError(f"unknown task {task_id!r}; known tasks: {self.task_ids}: pass z= or register it")
+        else:
+            # evaluating an arbitrary env with a given z: register-free, layout from the env
+            self._check_layout(layout, task_id or "env")
+            task_id = None
+        n = vec_env.num_envs
+        targets = np.array([(n_episodes + i) // n for i in range(n)])
+        counts = np.zeros(n, dtype=int)
+        cur_ret, cur_len = np.zeros(n), np.zeros(n, dtype=int)
+        returns, lengths, successes = [], [], []
+        obs, state = vec_env.reset(), None
+        starts = np.ones(n, dtype=bool)
+        while (counts < targets).any():
+            if task_id is not None:
+                actions, state = self.predict(obs, state, starts, deterministic, task_id=task_id, z=z)
+            else:  # an env outside the registry: the given z and the env's own layout
+                obs_array = np.asarray(obs["obs"], dtype=np.float32)
+                mask = checked_mask(obs_array, obs["action_mask"], layout, None)
+                actions, state = self._act(
+                    obs_array, mask, state, starts, deterministic, layout, checked_z(z, self.task_rep_dim)
+                )
+            obs, rewards, dones, infos = vec_env.step(actions)
+            cur_ret += rewards
+            cur_len += 1
+            starts = dones
+            for i in np.flatnonzero(dones):
+                if counts[i] < targets[i]:
+                    returns.append(float(cur_ret[i]))
+                    lengths.append(int(cur_len[i]))
+                    successes.append(float(infos[i].get("is_success", False)))
+                    counts[i] += 1
+                cur_ret[i], cur_len[i] = 0.0, 0
+        return returns, lengths, successes
 
     # -- saving ----------------------------------------------------------------------------------
     def _excluded_save_params(self) -> list[str]:
