@@ -17,7 +17,7 @@ from stable_baselines3.common.callbacks import CheckpointCallback
 
 from sb3_mattar import MATTAR, MATTARCheckpointCallback
 from sb3_mattar.common.serialization import read_tree, write_tree
-from sb3_mattar.mattar.checkpoint import CheckpointError
+from sb3_mattar.mattar.checkpoint import CheckpointError, read_checkpoint
 from tests._settings import FAST
 
 TASKS = ["mattar/Spread-2-v0", "mattar/Spread-3-v0"]
@@ -85,6 +85,39 @@ def test_resumed_run_equals_uninterrupted(uninterrupted, tmp_path):
     # the same stochastic actions from here on (model generator, envs and GRU states)
     a, b = stochastic_actions(uninterrupted, TASKS[1]), stochastic_actions(resumed, TASKS[1])
     np.testing.assert_array_equal(a, b)
+
+
+def test_a_warm_start_checkpoint_without_buffers_resumes_the_counters(tmp_path):
+    """The full checkpoint is gone (a new machine): the small one without buffers resumes the model, optimizer,
+    targets, counters, epsilon and statistics; the buffers refill from new episodes, and the model says so."""
+    model = new_model()
+    model.learn(600)
+    full, small = tmp_path / "full.zip", tmp_path / "small.zip"
+    model.save_checkpoint(full)
+    model.save_checkpoint(small, extra={"curve": [1, 2]}, buffers=False)
+    assert os.path.getsize(small) < os.path.getsize(full)
+    assert all(task["buffer"] is None and task["running"] is None for task in read_checkpoint(small)["tasks"])
+    assert all(task["buffer"] is not None for task in read_checkpoint(full)["tasks"])
+    os.remove(full)
+    with pytest.warns(UserWarning, match="holds no episode buffers"):
+        resumed = MATTAR.load_checkpoint(small)
+    assert resumed.resumed_without_buffers and resumed.checkpoint_extra == {"curve": [1, 2]}
+    for name in ("num_timesteps", "_n_updates", "_episode_num", "_episodes_since_target_update", "_rollout_index"):
+        assert getattr(resumed, name) == getattr(model, name), name
+    assert resumed.task_timesteps == model.task_timesteps and resumed.task_updates == model.task_updates
+    assert resumed.exploration_rate == model.exploration_rate
+    sa, sb = model.policy.state_dict(), resumed.policy.state_dict()
+    assert all(th.equal(sa[k], sb[k]) for k in sa)  # online and target networks
+    assert str(model.policy.optimizer.state_dict()) == str(resumed.policy.optimizer.state_dict())
+    assert all(len(resumed.get_task_buffer(t)) == 0 for t in TASKS)
+    updates = resumed._n_updates
+    resumed.learn(600, reset_num_timesteps=False)
+    assert all(len(resumed.get_task_buffer(t)) > 0 for t in TASKS) and resumed._n_updates > updates
+    assert not MATTAR.load_checkpoint(_full_again(model, tmp_path)).resumed_without_buffers
+
+
+def _full_again(model: MATTAR, tmp_path) -> str:
+    return str(model.save_checkpoint(tmp_path / "again.zip"))
 
 
 def test_callback_saves_on_schedule_at_rollout_starts(tmp_path):

@@ -377,7 +377,7 @@ class TeamAlgorithm(BaseAlgorithm):
 
     # -- saving ----------------------------------------------------------------------------------
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_runners", "_rng", "checkpoint_extra"]
+        return [*super()._excluded_save_params(), "_runners", "_rng", "checkpoint_extra", "resumed_without_buffers"]
 
     def save(
         self,

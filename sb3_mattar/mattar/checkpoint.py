@@ -212,10 +212,12 @@ def _check_format(tree: Any, expected: str, what: str) -> None:
 
 
 # -- checkpoints ----------------------------------------------------------------------------------
-def runner_state(runner: TaskRunner) -> dict[str, Any]:
+def runner_state(runner: TaskRunner, with_buffer: bool = True) -> dict[str, Any]:
+    """A task's counters and statistics, and (``with_buffer``) its buffer and running episodes."""
     running = None
     get_state = getattr(runner.vec_env, "get_state", None)
-    env_state = get_state() if runner.last_obs is not None and callable(get_state) else None
+    # the running episodes live in the buffer's staging rows: without the buffer they cannot go on
+    env_state = get_state() if with_buffer and runner.last_obs is not None and callable(get_state) else None
     if env_state is not None:
         running = {"last_obs": dict(runner.last_obs), "hidden": runner.hidden, "env": env_state}
     return {
@@ -225,7 +227,7 @@ def runner_state(runner: TaskRunner) -> dict[str, Any]:
         "counters": {k: v for k, v in vars(runner).items() if isinstance(v, (int, float)) and not isinstance(v, bool)},
         "ep_rewards": [float(x) for x in runner.ep_rewards],
         "ep_successes": [float(x) for x in runner.ep_successes],
-        "buffer": buffer_state(runner.buffer, with_staging=running is not None),
+        "buffer": buffer_state(runner.buffer, with_staging=running is not None) if with_buffer else None,
         "running": running,
     }
 
@@ -312,7 +314,8 @@ def restore_runner(runner: TaskRunner, entry: dict[str, Any], agent_net: Any, de
     running = entry["running"]
     set_state = getattr(runner.vec_env, "set_state", None)
     can_continue = running is not None and callable(set_state) and entry["n_envs"] == runner.vec_env.num_envs
-    restore_buffer(runner.buffer, entry["buffer"], task_id, exact=True)
+    if entry["buffer"] is not None:  # a checkpoint without buffers: they refill from new episodes
+        restore_buffer(runner.buffer, entry["buffer"], task_id, exact=True)
     if can_continue:
         # every field is checked before the env or the runner changes
         last_obs = _checked_obs(running["last_obs"], runner, task_id)

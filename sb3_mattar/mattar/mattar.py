@@ -349,9 +349,9 @@ class MATTAR(MultiTaskValueDecomposition):
         super()._after_load()
         self._source_data = {}
 
-    def _run_state(self, extra: dict[str, Any] | None) -> dict[str, Any]:
+    def _run_state(self, extra: dict[str, Any] | None, buffers: bool = True) -> dict[str, Any]:
         # phase 1's source samples: adapt's per-source errors after a resume need not collect them again
-        state = super()._run_state(extra)
+        state = super()._run_state(extra, buffers)
         state["source_data"] = {k: transition_state(d) for k, d in self._source_data.items()}
         return state
 

@@ -178,6 +178,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         self._timesteps_per_task: int | None = None  # learn()'s budget of each task, while it runs
         # what save_checkpoint(extra=...) stored, after load_checkpoint
         self.checkpoint_extra: dict[str, Any] | None = None
+        # after load_checkpoint: whether the checkpoint was a warm start without buffers
+        self.resumed_without_buffers = False
         self._validate_hyperparameters()
 
         if env is not None:

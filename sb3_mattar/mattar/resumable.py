@@ -75,7 +75,9 @@ class Resumable:
                 continue
             restore_buffer(self._runners[task_id].buffer, entry["buffer"], task_id)
 
-    def save_checkpoint(self, path: str | pathlib.Path, extra: dict[str, Any] | None = None) -> pathlib.Path:
+    def save_checkpoint(
+        self, path: str | pathlib.Path, extra: dict[str, Any] | None = None, buffers: bool = True
+    ) -> pathlib.Path:
         """Save a checkpoint that :meth:`load_checkpoint` resumes exactly: the model (as :meth:`save`), every
         training task's buffer and running episodes, the counters, episode statistics and random states.
 
@@ -84,16 +86,23 @@ class Resumable:
         uninterrupted run step for step on our batched task families; envs that cannot save their
         state (DummyVecEnv of PettingZoo envs, SMAX) start new episodes.
 
+        ``buffers=False`` writes a warm-start checkpoint: everything but the episode buffers and the running
+        episodes (a few MB where the buffers take GBs, small enough to keep beside the results). Resuming from
+        it starts new episodes and waits for each buffer to hold a batch again before updating it; the loaded
+        model says so in :attr:`resumed_without_buffers`.
+
         :param path: the file (``.zip`` added when it has no suffix).
         :param extra: JSON-able data of the caller's, given back as ``model.checkpoint_extra`` on loading.
+        :param buffers: also save the episode buffers and running episodes (an exact resume).
         :return: the path written.
         """
-        return write_checkpoint_file(path, self.save, self._run_state(extra))
+        return write_checkpoint_file(path, self.save, self._run_state(extra, buffers))
 
-    def _run_state(self, extra: dict[str, Any] | None) -> dict[str, Any]:
+    def _run_state(self, extra: dict[str, Any] | None, buffers: bool = True) -> dict[str, Any]:
         """What a checkpoint holds besides the model: every task's runner, the episode statistics, the random states."""
         return {
-            "tasks": [runner_state(runner) for runner in self._runners.values()],
+            "buffers": buffers,
+            "tasks": [runner_state(runner, with_buffer=buffers) for runner in self._runners.values()],
             "ep_info_buffer": episode_infos(self.ep_info_buffer),
             "ep_success_buffer": episode_infos(self.ep_success_buffer),
             "rng": {"model": generator_state(self._rng), **global_rng_states()},
@@ -119,6 +128,13 @@ class Resumable:
         self._rng = generator_from_state(tree["rng"]["model"])
         set_global_rng_states(tree["rng"])
         self.checkpoint_extra = tree.get("extra")
+        self.resumed_without_buffers = not tree["buffers"]
+        if self.resumed_without_buffers:
+            warnings.warn(
+                f"checkpoint {path} holds no episode buffers (a warm start): new episodes refill them, and each task's "
+                "updates wait until its buffer holds a batch",
+                stacklevel=3,
+            )
 
     @staticmethod
     def read_checkpoint_extra(path: str | pathlib.Path) -> dict[str, Any] | None:
@@ -137,7 +153,7 @@ class Resumable:
         """Load a :meth:`save_checkpoint` file ready to go on training: continue a run of ``total`` steps
         with ``model.learn(total - model.num_timesteps, reset_num_timesteps=False)``.
 
-        :param path: the checkpoint file.
+        :param path: the checkpoint file (with buffers, or a warm start without them: ``save_checkpoint(buffers=False)``).
         :param env: the training tasks, in the checkpoint's order or any order (default: rebuilt from
             their ids, which works for ``mattar/`` and other registered gymnasium ids).
         :param device: torch device.
