@@ -23,6 +23,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from sb3_mattar.benchmark.profiles import FAMILIES, METHODS, PROFILES
+from sb3_mattar.benchmark.tables import budget_text
 
 
 def steps(text: str) -> int:
@@ -65,13 +66,13 @@ def profiles_help() -> str:
     lines = ["profiles (--profile; an explicit flag overrides its profile's value):"]
     for p in PROFILES.values():
         lines.append(
-            f"  {p.name:<7s} {p.seeds} seed(s), {p.timesteps:,} training steps, {p.adapt_steps:,} adaptation steps, "
-            f"{p.eval_episodes} evaluation episodes"
+            f"  {p.name:<7s} {p.seeds} seed(s), {budget_text(p.timesteps, p.timesteps_per_task)}, "
+            f"{p.adapt_steps:,} adaptation steps, {p.eval_episodes} evaluation episodes"
         )
         if p.model_kwargs:
             lines.append("          MATTAR overrides: " + ", ".join(f"{k}={v}" for k, v in p.model_kwargs.items()))
         if p.exploration_fraction is not None:
-            lines.append(f"          exploration_steps: {p.exploration_fraction} of each source task's share of the steps")
+            lines.append(f"          exploration_steps: {p.exploration_fraction} of each source task's own steps")
         lines.append(f"          {p.note}")
     lines.append("")
     lines.append("families (--family; --sources / --unseen take sizes or names as below, or full ids):")
@@ -108,7 +109,16 @@ def _common(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seeds", type=int, help="number of seeds, seeds 0..N-1 (default: the profile's)")
     parser.add_argument(
-        "--timesteps", type=steps, help="training steps on the sources per run, e.g. 2e6 (default: the profile's)"
+        "--timesteps",
+        type=steps,
+        help="training env steps on the sources per run, all sources together, e.g. 2e6; given without "
+        "--timesteps-per-task it is the whole budget (default: the profile's)",
+    )
+    parser.add_argument(
+        "--timesteps-per-task",
+        type=steps,
+        help="env steps of each source task per run, e.g. 2e6 (the authors' budget): a task stops there while the "
+        "others go on; given without --timesteps there is no cap in all (default: the profile's)",
     )
     parser.add_argument(
         "--adapt-steps", type=steps, help="steps to infer an unseen task's representation (default: the profile's)"
@@ -271,6 +281,7 @@ def _run(args: argparse.Namespace) -> int:
         "sources": args.sources,
         "seeds": args.seeds,
         "timesteps": args.timesteps,
+        "timesteps_per_task": args.timesteps_per_task,
         "adapt_steps": args.adapt_steps,
         "eval_episodes": args.eval_episodes,
         "curve_every": args.curve_every,

@@ -31,6 +31,7 @@ from sb3_mattar.benchmark.runs import (
     load_model,
     new_model,
     resume_checkpoint,
+    source_budget,
 )
 from sb3_mattar.benchmark.spec import RunSpec
 from sb3_mattar.benchmark.throughput import CollectionTimer, collection_summary
@@ -83,7 +84,8 @@ def _build(spec: RunSpec) -> tuple[Any, dict[str, Any] | None]:
             _warn_if_init_differs(model, kwargs, spec.init_from)
         else:
             model = new_model(spec.sources, METHODS["mattar"], plain)
-            model.learn(spec.timesteps)
+            remaining, per_task = source_budget(model, plain)
+            model.learn(remaining, timesteps_per_task=per_task)
         rep = adapt(model, target, spec)
         # where the target's decay starts: None (runs made before the option) started it as on a new task
         model.finetune_initial_eps = model.exploration_initial_eps if spec.finetune_eps is None else spec.finetune_eps

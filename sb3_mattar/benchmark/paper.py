@@ -127,9 +127,10 @@ PAPER_CASE_STUDY: dict[str, object] = {
     ),
 }
 
-# The paper's budget (Section 4 and Appendix D): 2M training steps, 5 seeds, 50k steps to infer
-# an unseen task's representation, 2M fine-tuning steps (Section 4.2).
-PAPER_BUDGET = {"timesteps": 2_000_000, "seeds": 5, "adapt_steps": 50_000, "finetune_steps": 2_000_000}
+# The paper's budget (Section 4 and Appendix D): 2M training steps for each source task (the authors' runner
+# gives each its own t_max), 5 seeds, 50k steps to infer an unseen task's representation, 2M fine-tuning steps
+# (Section 4.2).
+PAPER_BUDGET = {"timesteps_per_task": 2_000_000, "seeds": 5, "adapt_steps": 50_000, "finetune_steps": 2_000_000}
 
 
 def paper_cell(family: str, method_label: str, task: int | str | None) -> tuple[float, float] | None:

@@ -132,7 +132,10 @@ class Profile:
 
     :param name: profile name.
     :param seeds: number of seeds (seeds ``0 .. seeds-1``).
-    :param timesteps: training env steps on the source tasks, per run.
+    :param timesteps: training env steps on the source tasks per run, all of them together (None: no cap in all,
+        each source has ``timesteps_per_task``).
+    :param timesteps_per_task: env steps each source task collects per run, as in the authors' multi-task loop
+        (None: ``timesteps`` alone).
     :param adapt_steps: env steps collected to infer each unseen task's representation.
     :param eval_episodes: episodes per task in the final zero-shot evaluation.
     :param curve_every: env steps between two learning-curve points.
@@ -145,20 +148,21 @@ class Profile:
     :param family_kwargs: family name -> MATTAR constructor overrides for that family only, applied on
         top of ``model_kwargs`` (e.g. what a family's larger episodes need to fit this machine's RAM).
     :param exploration_fraction: when set and ``model_kwargs`` gives no ``exploration_steps``, epsilon
-        anneals over this fraction of each source task's share of ``timesteps`` (MATTAR anneals per
-        task): ``exploration_steps = round(fraction * timesteps / n_sources)``. A fixed step count
-        would leave epsilon high on a family with many sources (eight Navigation goals).
+        anneals over this fraction of each source task's own steps (MATTAR anneals per task):
+        ``timesteps_per_task``, or the task's share ``timesteps / n_sources`` without one. A fixed step count
+        would leave epsilon high on a family with many sources sharing a budget in all (eight Navigation goals).
     :param note: one sentence printed with every table made under this profile.
     """
 
     name: str
     seeds: int
-    timesteps: int
+    timesteps: int | None
     adapt_steps: int
     eval_episodes: int
     curve_every: int
     curve_episodes: int
     finetune_steps: int
+    timesteps_per_task: int | None = None
     methods: tuple[str, ...] = tuple(METHODS)
     max_sources: int | None = None
     max_unseen: int | None = None
@@ -167,12 +171,18 @@ class Profile:
     exploration_fraction: float | None = None
     note: str = ""
 
-    def exploration_steps(self, timesteps: int, n_sources: int) -> int | None:
-        """Epsilon's decay length per task for a run of ``timesteps`` on ``n_sources`` tasks (None: no
-        fraction; an ``exploration_steps`` in the resolved ``model_kwargs`` wins, see ``resolve_config``)."""
+    def __post_init__(self) -> None:
+        if self.timesteps is None and self.timesteps_per_task is None:
+            raise ValueError(f"profile {self.name!r} needs a budget: timesteps, timesteps_per_task or both")
+
+    def exploration_steps(self, timesteps: int | None, n_sources: int, timesteps_per_task: int | None = None) -> int | None:
+        """Epsilon's decay length per task for a run of ``timesteps`` in all (or ``timesteps_per_task`` each) on
+        ``n_sources`` tasks (None: no fraction; an ``exploration_steps`` in the resolved ``model_kwargs`` wins,
+        see ``resolve_config``)."""
         if self.exploration_fraction is None:
             return None
-        return max(1, round(self.exploration_fraction * timesteps / max(1, n_sources)))
+        per_task = timesteps_per_task if timesteps_per_task is not None else (timesteps or 0) / max(1, n_sources)
+        return max(1, round(self.exploration_fraction * per_task))
 
 
 PROFILES: dict[str, Profile] = {
@@ -222,23 +232,25 @@ PROFILES: dict[str, Profile] = {
             exploration_fraction=0.2,
             family_kwargs={"spread": SPREAD_KWARGS},
             note=(
-                "quick: 2 seeds, 100k training steps, 5k adaptation steps, batches of 8 episodes per task, "
-                "phase 1 on 5k samples per source with 300 explainer updates of 64 (the paper: 5 seeds, 2M steps, "
-                "50k adaptation steps, 32 episodes, 50k samples); sized for one family in about 40 min on an idle "
+                "quick: 2 seeds, 100k training steps in all, 5k adaptation steps, batches of 8 episodes per task, "
+                "phase 1 on 5k samples per source with 300 explainer updates of 64 (the paper: 5 seeds, 2M steps per source "
+                "task, 50k adaptation steps, 32 episodes, 50k samples); sized for one family in about 40 min on an idle "
                 "2-core CPU with --n-jobs 2. Not the paper's budget."
             ),
         ),
         Profile(
             name="paper",
             seeds=5,
-            timesteps=2_000_000,
+            # the authors' budget: 2M env steps for each source task (their runner's t_max per task), no cap in all
+            timesteps=None,
+            timesteps_per_task=2_000_000,
             adapt_steps=50_000,
             eval_episodes=32,
             curve_every=50_000,
             curve_episodes=16,
             finetune_steps=2_000_000,
-            # a quarter of the authors' updates per episode: with four sources one update per episode is
-            # ~4 h per run here, a quarter fits 90 min, and per wall-clock second it learnt more
+            # a quarter of the authors' updates per episode: with four sources sharing 2M steps one update per
+            # episode was ~4 h per run here, a quarter fit 90 min, and per wall-clock second it learnt more
             # (docs/results.md, "Learning the sources"); the library default stays the authors' 1
             model_kwargs={"gradient_steps": 0.25},
             family_kwargs={
@@ -252,11 +264,11 @@ PROFILES: dict[str, Profile] = {
                 "smax-marines": {"obs_dtype": "float16"},
                 "smax-sz": {"obs_dtype": "float16"},
             },
-            # a tenth of each task's share: 50k on four sources, the authors' (and the library's) default
-            exploration_fraction=0.1,
+            # 50k of each task's 2M steps: the authors' epsilon_anneal_time (and the library's default)
+            exploration_fraction=0.025,
             note=(
-                "paper: the paper's budget (2M steps, 5 seeds, 50k adaptation steps, 32 episodes), with 0.25 "
-                "updates per collected episode (the authors': 1) except on Spread (1)."
+                "paper: the paper's budget (2M env steps per source task, 5 seeds, 50k adaptation steps, 32 episodes), "
+                "with 0.25 updates per collected episode (the authors': 1) except on Spread (1)."
             ),
         ),
     )

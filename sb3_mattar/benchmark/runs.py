@@ -138,11 +138,11 @@ class LearningCurveCallback(BaseCallback):
 
 
 class ProgressFileCallback(BaseCallback):
-    """Write ``{"steps", "total"}`` to ``progress.json`` now and then, for the grid's progress bar and
-    ``benchmark status``.
+    """Write ``{"steps", "total", "task_steps"}`` (the steps in all, the planned total, each training task's own steps)
+    to ``progress.json`` now and then, for the grid's progress bar and ``benchmark status``.
 
     :param folder: the run's folder.
-    :param total: env steps this ``learn`` call will take.
+    :param total: env steps the training is planned to take in all.
     :param every: env steps between two writes.
     :param curve: a learning curve to write beside them (fine-tuning, whose checkpoint comes only every few minutes:
         ``benchmark status`` shows its last point).
@@ -157,6 +157,7 @@ class ProgressFileCallback(BaseCallback):
     def _on_step(self) -> bool:
         if self.num_timesteps >= self._next:
             progress: dict[str, Any] = {"steps": int(self.num_timesteps), "total": self.total}
+            progress["task_steps"] = {task: int(n) for task, n in self.model.task_timesteps.items()}
             if self.curve is not None:
                 progress["curve"] = self.curve.to_dict()
             write_json(self.path, progress)
@@ -172,6 +173,33 @@ def new_model(tasks: Sequence[str], method: Method, spec: RunSpec) -> Any:
     from sb3_mattar.mattar.mattar import MATTAR
 
     return MATTAR("PINPolicy", list(tasks), seed=spec.seed, verbose=0, **method.kwargs, **spec.model_kwargs)
+
+
+def source_budget(model: Any, spec: RunSpec) -> tuple[int, int | None]:
+    """``learn``'s budgets for the training on the sources: env steps still to collect in all, and each task's own.
+
+    Without a cap in all (``spec.timesteps`` None) the steps in all are the most the budgets per task let the
+    tasks collect, so that only each task's own budget ends it: a task stops at the end of the rollout that
+    reaches its budget, and a rollout (``n_envs`` episodes of one task) takes at most ``n_envs x episode_limit``
+    steps. (A cap of exactly ``n_sources x timesteps_per_task`` would end the last task short of its budget by
+    the steps the others' last rollouts took past theirs.)
+
+    :return: ``(remaining, timesteps_per_task)``; both count from the model's own counters, so a resumed run
+        goes on where its checkpoint stopped.
+    """
+    per_task = spec.timesteps_per_task
+    if spec.timesteps is not None:
+        total = spec.timesteps
+    else:
+        tasks = model.training_task_ids
+        total = sum(per_task + model.get_task_env(t).num_envs * model.get_task(t).episode_limit for t in tasks)
+    return total - model.num_timesteps, per_task
+
+
+def budget_left(model: Any, spec: RunSpec) -> bool:
+    """Whether the training on the sources has steps left to collect, in all and on some task."""
+    remaining, per_task = source_budget(model, spec)
+    return remaining > 0 and (per_task is None or any(n < per_task for n in model.task_timesteps.values()))
 
 
 def network_settings(model: Any) -> dict[str, Any] | None:
@@ -268,6 +296,9 @@ def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
         "timing_s": timing,
         "throughput": trained.get("throughput"),
         "num_timesteps": trained["num_timesteps"],
+        # a trained.json without the counts per task gives None
+        "task_timesteps": trained.get("task_timesteps"),
+        "task_updates": trained.get("task_updates"),
     }
 
 
@@ -286,7 +317,8 @@ def checkpoint_interval_s() -> float:
 
 
 def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, dict[str, Any]]:
-    """Train ``method`` on the sources for ``spec.timesteps``, resumably; save the model and ``trained.json``.
+    """Train ``method`` on the sources for the spec's budget (``timesteps`` in all, ``timesteps_per_task`` each, or
+    both), resumably; save the model and ``trained.json``.
 
     Every :func:`checkpoint_interval_s` seconds ``checkpoint.zip`` gets the whole training state
     (:meth:`MATTAR.save_checkpoint`: model, optimizer, targets, buffers, counters, RNG states) with
@@ -320,11 +352,12 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
     checkpoint = MATTARCheckpointCallback(
         path, save_interval_s=checkpoint_interval_s(), save_on_training_end=False, extra=run_state
     )
-    remaining = spec.timesteps - model.num_timesteps
-    if remaining > 0 and not curve.solved() and not clock.reached():
+    if budget_left(model, spec) and not curve.solved() and not clock.reached():
+        remaining, per_task = source_budget(model, spec)
         # the timer after the checkpoint: a checkpoint written at a rollout's start is not collection time
-        callbacks = CallbackList([curve, ProgressFileCallback(folder, spec.timesteps), checkpoint, timer, clock])
-        model.learn(remaining, callback=callbacks, reset_num_timesteps=model.num_timesteps == 0)
+        callbacks = CallbackList([curve, ProgressFileCallback(folder, spec.planned_timesteps), checkpoint, timer, clock])
+        reset = model.num_timesteps == 0
+        model.learn(remaining, callback=callbacks, reset_num_timesteps=reset, timesteps_per_task=per_task)
     state = run_state()
     train_s = state["elapsed_s"] - curve.eval_time_s
     trained = {
@@ -335,6 +368,9 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
         "throughput": collection_summary(model, timer, train_s),
         "num_timesteps": int(model.num_timesteps),
         "n_updates": int(model._n_updates),
+        # each source's own env steps and the updates its batches took part in (the budget per task counts the steps)
+        "task_timesteps": {task: int(n) for task, n in model.task_timesteps.items()},
+        "task_updates": {task: int(n) for task, n in model.task_updates.items()},
         "buffer_episodes": {task: len(model.get_task_buffer(task)) for task in spec.sources},
         "resumes": state["resumes"],
         "stopped_when_solved": curve.solved(),

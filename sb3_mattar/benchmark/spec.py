@@ -28,7 +28,8 @@ class RunSpec:
     :param seed: random seed of the run.
     :param sources: gymnasium ids of the source tasks.
     :param unseen: gymnasium ids of the unseen tasks (finetune: the one target task).
-    :param timesteps: training env steps on the sources.
+    :param timesteps: training env steps on the sources, all of them together (SB3's ``total_timesteps``; None: no
+        cap in all, each source has its ``timesteps_per_task``).
     :param adapt_steps: env steps to infer each unseen task's representation.
     :param eval_episodes: episodes per task in the final evaluation.
     :param curve_every: env steps between two learning-curve points.
@@ -41,6 +42,8 @@ class RunSpec:
         rate is at least this in two learning-curve points in a row (None: train ``timesteps``).
     :param max_train_s: end the training on the sources once the policy has trained this many seconds of
         wall-clock (phase 1 and evaluations left out, resumed runs added up; None: no cap).
+    :param timesteps_per_task: env steps each source task collects in all (the authors' budget: 2M per source); a
+        task stops there while the others go on (None: no budget per task, ``timesteps`` alone).
     :param finetune_eps: finetune only, the ``finetune`` variant: the epsilon its exploration of the target
         starts at (then the model's linear decay to its final epsilon; MATTAR's ``finetune_initial_eps``). None:
         the model's ``exploration_initial_eps``, as for a task new to it (the runs made before the option).
@@ -54,7 +57,7 @@ class RunSpec:
     seed: int
     sources: tuple[str, ...]
     unseen: tuple[str, ...]
-    timesteps: int
+    timesteps: int | None
     adapt_steps: int
     eval_episodes: int
     curve_every: int
@@ -65,6 +68,7 @@ class RunSpec:
     stop_when_solved: float | None = None
     max_train_s: float | None = None
     finetune_eps: float | None = None
+    timesteps_per_task: int | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("transfer", "finetune"):
@@ -73,8 +77,13 @@ class RunSpec:
         self.unseen = tuple(self.unseen)
         for name in ("seed", "timesteps", "adapt_steps", "eval_episodes", "curve_every", "curve_episodes", "finetune_steps"):
             value = getattr(self, name)
+            if name == "timesteps" and value is None and self.timesteps_per_task is not None:
+                continue  # no cap in all: each source's own budget ends the training
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"RunSpec.{name} must be a non-negative int, got {value!r} ({type(value).__name__})")
+        per_task = self.timesteps_per_task
+        if per_task is not None and (not isinstance(per_task, int) or isinstance(per_task, bool) or per_task < 1):
+            raise ValueError(f"RunSpec.timesteps_per_task must be an int >= 1 or None, got {per_task!r}")
         if not self.sources:
             raise ValueError("RunSpec needs at least one source task")
         level = self.stop_when_solved
@@ -90,6 +99,13 @@ class RunSpec:
             raise ValueError(f"RunSpec.finetune_eps must be an epsilon in [0, 1] or None, got {eps!r}")
 
     @property
+    def planned_timesteps(self) -> int:
+        """Env steps the training on the sources takes: ``timesteps``, or fewer when the sources' own budgets
+        (``n_sources x timesteps_per_task``) end it first (each task's last rollout may pass its budget)."""
+        budgets = None if self.timesteps_per_task is None else self.timesteps_per_task * len(self.sources)
+        return min(n for n in (self.timesteps, budgets) if n is not None)
+
+    @property
     def name(self) -> str:
         """Folder name of the run: ``<method>_seed<k>``."""
         return f"{self.method}_seed{self.seed}"
@@ -98,7 +114,7 @@ class RunSpec:
         data = dataclasses.asdict(self)
         data["sources"] = list(self.sources)
         data["unseen"] = list(self.unseen)
-        for key in ("stop_when_solved", "max_train_s", "finetune_eps"):
+        for key in ("stop_when_solved", "max_train_s", "finetune_eps", "timesteps_per_task"):
             if data[key] is None:
                 del data[key]  # the specs of runs made before the option stay the same
         return data

@@ -68,7 +68,9 @@ def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str
         (the host and process id running it now, where one holds its claim).
     """
     now = time.time() if now is None else now
-    row: dict[str, Any] = {"name": spec.name, "state": "not started", "total": spec.timesteps, "max_train_s": spec.max_train_s}
+    total = spec.planned_timesteps if spec.kind == "transfer" else spec.finetune_steps
+    row: dict[str, Any] = {"name": spec.name, "state": "not started", "total": total, "max_train_s": spec.max_train_s}
+    row["timesteps_per_task"] = spec.timesteps_per_task if spec.kind == "transfer" else None
     if not os.path.isdir(folder):
         return row
     row["stale"] = sorted(name for name in os.listdir(folder) if name.startswith("checkpoint.stale-"))
@@ -80,6 +82,7 @@ def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str
     if trained is not None and trained.get("spec") == spec.to_dict():
         timing = trained.get("timing_s", {})
         row.update(steps=trained.get("num_timesteps"), policy_train_s=timing.get("policy_train"))
+        row.update(task_steps=trained.get("task_timesteps"))
         row.update(resumes=trained.get("resumes"), last_point=_last_point(trained.get("curve")))
         if row["state"] != "finished":
             row["state"] = "adapting"
@@ -89,7 +92,7 @@ def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str
     progress = _read_json(os.path.join(folder, PROGRESS_FILE))
     if progress is not None:
         age = _age_s(os.path.join(folder, PROGRESS_FILE), now)
-        row.update(state="started", steps=progress.get("steps"), progress_age_s=age)
+        row.update(state="started", steps=progress.get("steps"), progress_age_s=age, task_steps=progress.get("task_steps"))
         # a fine-tuning run: its own budget, and its curve so far (newer than its checkpoint's)
         row.update(total=progress.get("total", row["total"]), last_point=_last_point(progress.get("curve")))
     checkpoint = os.path.join(folder, CHECKPOINT_FILE)

@@ -31,7 +31,14 @@ from sb3_mattar.benchmark.profiles import FINETUNE_VARIANTS, get_family, get_met
 from sb3_mattar.benchmark.runner import RunFn, run_grid
 from sb3_mattar.benchmark.runs import methods_to_train, transfer_run
 from sb3_mattar.benchmark.spec import RunSpec, git_commit, load_finished, package_versions, run_dir, write_json
-from sb3_mattar.benchmark.tables import format_mean_std, mean_std, options_line, summarise_transfer, transfer_report
+from sb3_mattar.benchmark.tables import (
+    budget_text,
+    format_mean_std,
+    mean_std,
+    options_line,
+    summarise_transfer,
+    transfer_report,
+)
 
 CONFIG_FILE = "config.json"
 
@@ -43,6 +50,7 @@ def resolve_config(
     unseen: Sequence[str] | None = None,
     seeds: int | None = None,
     timesteps: int | None = None,
+    timesteps_per_task: int | None = None,
     adapt_steps: int | None = None,
     eval_episodes: int | None = None,
     curve_every: int | None = None,
@@ -60,7 +68,10 @@ def resolve_config(
     :param sources: source task names or ids (default: the family's, cut to the profile's ``max_sources``).
     :param unseen: unseen task names or ids (default: the family's, cut to ``max_unseen``).
     :param seeds: number of seeds.
-    :param timesteps: training steps per run.
+    :param timesteps: training steps per run, all sources together. Given alone, it replaces the profile's
+        budget (a profile's budget per task included).
+    :param timesteps_per_task: env steps of each source task per run (a task stops there while the others go on).
+        Given alone, it replaces the profile's budget: no cap in all.
     :param adapt_steps: steps to infer an unseen task's representation.
     :param eval_episodes: evaluation episodes per task.
     :param curve_every: env steps between learning-curve points.
@@ -76,6 +87,8 @@ def resolve_config(
     sources = list(sources) if sources else list(fam.sources[: prof.max_sources])
     unseen = list(unseen) if unseen else list(fam.unseen[: prof.max_unseen])
     methods = [get_method(m).key for m in (methods or prof.methods)]
+    if timesteps is None and timesteps_per_task is None:
+        timesteps, timesteps_per_task = prof.timesteps, prof.timesteps_per_task
     config = {
         "family": fam.name,
         "profile": prof.name,
@@ -83,7 +96,8 @@ def resolve_config(
         "sources": [fam.env_id(s) for s in sources],
         "unseen": [fam.env_id(u) for u in unseen],
         "seeds": prof.seeds if seeds is None else seeds,
-        "timesteps": prof.timesteps if timesteps is None else timesteps,
+        "timesteps": timesteps,
+        "timesteps_per_task": timesteps_per_task,
         "adapt_steps": prof.adapt_steps if adapt_steps is None else adapt_steps,
         "eval_episodes": prof.eval_episodes if eval_episodes is None else eval_episodes,
         "curve_every": prof.curve_every if curve_every is None else curve_every,
@@ -98,14 +112,19 @@ def resolve_config(
     if max_train_s is not None:
         config["max_train_s"] = max_train_s
     for key in ("seeds", "timesteps", "adapt_steps", "eval_episodes", "curve_every", "finetune_steps"):
+        if key == "timesteps" and config[key] is None:
+            continue  # a budget per task alone
         if not isinstance(config[key], int) or config[key] < 0:
             raise ValueError(f"{key} must be a non-negative int, got {config[key]!r} ({type(config[key]).__name__})")
+    per_task = config["timesteps_per_task"]
+    if per_task is not None and (not isinstance(per_task, int) or isinstance(per_task, bool) or per_task < 1):
+        raise ValueError(f"timesteps_per_task must be an int >= 1, got {per_task!r} ({type(per_task).__name__})")
     if config["seeds"] < 1:
         raise ValueError(f"seeds must be >= 1, got {config['seeds']}")
     overlap = set(config["sources"]) & set(config["unseen"])
     if overlap:
         raise ValueError(f"tasks {sorted(overlap)} are both source and unseen tasks")
-    exploration = prof.exploration_steps(config["timesteps"], len(config["sources"]))
+    exploration = prof.exploration_steps(config["timesteps"], len(config["sources"]), per_task)
     if exploration is not None and "exploration_steps" not in config["model_kwargs"]:
         config["model_kwargs"]["exploration_steps"] = exploration
     return config
@@ -123,6 +142,8 @@ def _spec(config: dict[str, Any], kind: str, method: str, seed: int, **extra: An
         "finetune_steps",
     )
     values = {k: config[k] for k in fields}
+    # a config without the key has a budget in all only
+    values["timesteps_per_task"] = config.get("timesteps_per_task")
     values["model_kwargs"] = dict(config["model_kwargs"])
     if kind == "transfer":
         values["stop_when_solved"] = config.get("stop_when_solved")
@@ -320,7 +341,11 @@ def write_finetune_report(
         "",
         f"Profile {config['profile']}: {config['profile_note']}",
         f"Budget: {config['seeds']} seed(s), {config['finetune_steps']} steps per curve"
-        + (f", MATTAR trained {config['timesteps']} steps on the sources first." if not config.get("init_from") else "."),
+        + (
+            f", MATTAR trained on the sources first ({budget_text(config['timesteps'], config.get('timesteps_per_task'))})."
+            if not config.get("init_from")
+            else "."
+        ),
         options_line(config),
         _exploration_line(config),
         "",

@@ -60,6 +60,9 @@ def summarise_transfer(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
                 "steps": run["figures"].get("num_timesteps"),
                 "train_s": run["figures"].get("timing_s", {}).get("train"),
                 "throughput": run["figures"].get("throughput"),
+                # None for a result without the counts per task
+                "task_timesteps": run["figures"].get("task_timesteps"),
+                "task_updates": run["figures"].get("task_updates"),
             }
             for run in sorted(own, key=lambda run: run["spec"]["seed"])
         ]
@@ -160,6 +163,29 @@ def training_table(summary: dict[str, Any]) -> str:
                 cells.append(f"{run['steps'] / 1e6:.2f}M steps{wall}")
         lines.append(_row(cells))
     return "\n".join(lines)
+
+
+def task_budget_table(summary: dict[str, Any], sources: Sequence[str]) -> str:
+    """Each trained run's env steps and gradient updates on each source task (rows: runs, columns: sources).
+
+    A cell reads ``<steps> (<updates> updates)``: the updates its task's batches took part in.
+    """
+    runs = [(entry["label"], run) for entry in summary.values() for run in entry.get("training", [])]
+    runs = [(label, run) for label, run in runs if run.get("task_timesteps")]
+    if not runs:
+        return MISSING
+    lines = [_row(["", "seed", *(task_label(s) for s in sources)]), _row(["---"] * (len(sources) + 2))]
+    for label, run in runs:
+        steps, updates = run["task_timesteps"], run.get("task_updates") or {}
+        cells = [_steps_updates(steps.get(task), updates.get(task)) for task in sources]
+        lines.append(_row([label, str(run["seed"]), *cells]))
+    return "\n".join(lines)
+
+
+def _steps_updates(steps: int | None, updates: int | None) -> str:
+    if steps is None:
+        return MISSING
+    return f"{steps:,}" + ("" if updates is None else f" ({updates:,} updates)")
 
 
 def collection_table(summary: dict[str, Any]) -> str:
@@ -279,6 +305,28 @@ def nearest_goals(task: str, sources: Sequence[str]) -> list[str]:
     return sorted(with_goal, key=lambda s: float(np.linalg.norm(goal(s) - target)))
 
 
+def budget_text(timesteps: int | None, timesteps_per_task: int | None) -> str:
+    """A training budget in words: env steps per source task, in all, or both."""
+    if timesteps_per_task is None:
+        return f"{timesteps:,} training steps in all"
+    if timesteps is None:
+        return f"{timesteps_per_task:,} env steps per source task"
+    return f"{timesteps_per_task:,} env steps per source task and at most {timesteps:,} in all"
+
+
+def budget_line(config: dict[str, Any]) -> str:
+    """The report's sentence on the budget of the training on the sources (and how the tasks share it)."""
+    timesteps, per_task = config["timesteps"], config.get("timesteps_per_task")
+    text = f"Training budget: {budget_text(timesteps, per_task)} per run"
+    if per_task is None:
+        return text + " (`--timesteps`): the sources take turns, a rollout each, until their steps together reach it."
+    return (
+        text + " (`--timesteps-per-task`" + ("" if timesteps is None else " and `--timesteps`") + "): each source "
+        "task stops once its own steps reach its budget, the rollout that reaches it finishing its episodes, while "
+        "the others go on, as in the authors' multi-task loop."
+    )
+
+
 def _row(cells: Sequence[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
@@ -299,8 +347,10 @@ def transfer_report(summary: dict[str, Any], config: dict[str, Any]) -> str:
         f"Command: `{config['command']}`",
         "",
         f"Profile {config['profile']}: {config['profile_note']}",
-        f"Budget: {config['seeds']} seed(s), {config['timesteps']} training steps per run, "
-        f"{config['adapt_steps']} adaptation steps per unseen task, {config['eval_episodes']} evaluation episodes per task.",
+        f"Budget: {config['seeds']} seed(s), {budget_text(config['timesteps'], config.get('timesteps_per_task'))} per "
+        f"run, {config['adapt_steps']} adaptation steps per unseen task, {config['eval_episodes']} evaluation episodes "
+        "per task.",
+        budget_line(config),
         options_line(config),
         "",
         "## Zero-shot success rate (ours / paper, mean ± std over seeds)",
@@ -319,6 +369,10 @@ def transfer_report(summary: dict[str, Any], config: dict[str, Any]) -> str:
         "## Training (env steps and wall-clock per run, evaluations excluded)",
         "",
         training_table(summary),
+        "",
+        "## Env steps and updates per source task",
+        "",
+        task_budget_table(summary, sources),
         "",
         "## Collection throughput (env steps per second; VecEnv and copies per task)",
         "",
