@@ -33,6 +33,7 @@ from sb3_mattar.benchmark.paper import paper_cell
 from sb3_mattar.benchmark.profiles import METHODS, paper_key, task_label
 from sb3_mattar.benchmark.runs import methods_to_train
 from sb3_mattar.benchmark.suite import finetune_benchmark, transfer_specs
+from sb3_mattar.benchmark.tables import summarise_transfer, transfer_report
 from sb3_mattar.mattar.task_rep import TaskRepresentation
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -71,7 +72,7 @@ def fake_transfer_run(spec: RunSpec, folder: str) -> dict:
                 dict(zip(spec.sources, errors.tolist(), strict=True)),
             )
             reps[unseen] = rep.to_dict()
-    n_points = max(1, spec.timesteps // max(1, spec.curve_every))
+    n_points = max(1, spec.planned_timesteps // max(1, spec.curve_every))
     curve = {
         "steps": [spec.curve_every * (k + 1) for k in range(n_points)],
         "success": {s: rng.uniform(size=n_points).tolist() for s in spec.sources},
@@ -80,7 +81,11 @@ def fake_transfer_run(spec: RunSpec, folder: str) -> dict:
         f.write(b"not a model")
     with open(os.path.join(folder, CALLS), "a") as f:
         f.write(f"{spec.name}\n")
-    return {"eval": evals, "task_reps": reps, "curve": curve, "timing_s": {}}
+    figures = {"eval": evals, "task_reps": reps, "curve": curve, "timing_s": {}}
+    if spec.timesteps_per_task is not None:  # what a run with a budget per task records (seeded counts)
+        figures["task_timesteps"] = {s: spec.timesteps_per_task + int(rng.integers(0, 50)) for s in spec.sources}
+        figures["task_updates"] = {s: int(rng.integers(1, 100)) for s in spec.sources}
+    return figures
 
 
 def failing_run(spec: RunSpec, folder: str) -> dict:
@@ -241,6 +246,108 @@ def test_config_resolution_and_errors():
     assert methods_to_train(["0 task rep."]) == ["mattar"]
 
 
+class _Resolved(Exception):
+    """Raised in place of running a grid: the test wants only its configuration."""
+
+
+def test_the_paper_profile_is_2m_env_steps_per_source_task(tmp_path, monkeypatch):
+    """The authors' loop gives each source task its own 2M env steps (no cap in all) and anneals epsilon over 50k
+    steps on each; the budget flags replace a profile's budget, alone or together."""
+    from sb3_mattar.benchmark import suite
+
+    for family in ("spread", "gather", "navigation"):
+        config = resolve_config(family, "paper", command="x")
+        assert (config["timesteps"], config["timesteps_per_task"]) == (None, 2_000_000), family
+        # each task's own 50k, whatever the number of sources (eight Navigation goals too), not 200k
+        assert config["model_kwargs"]["exploration_steps"] == 50_000, family
+        spec = transfer_specs(config)[0]
+        assert spec.timesteps_per_task == 2_000_000 and spec.timesteps is None
+        assert spec.planned_timesteps == 2_000_000 * len(config["sources"])
+    # --timesteps alone: a budget in all, as before the profile had one per task
+    alone = resolve_config("spread", "paper", timesteps=100_000, command="x")
+    assert (alone["timesteps"], alone["timesteps_per_task"]) == (100_000, None)
+    assert transfer_specs(alone)[0].planned_timesteps == 100_000
+    # the cheap profiles keep their budget in all; a budget per task replaces it, with or without a cap in all
+    assert (tiny_config()["timesteps"], tiny_config()["timesteps_per_task"]) == (2_000, None)
+    per_task = resolve_config("spread", "quick", timesteps_per_task=30_000, command="x")
+    assert (per_task["timesteps"], per_task["timesteps_per_task"]) == (None, 30_000)
+    # quick's epsilon anneals over a fifth of each task's own steps: its budget per task here
+    assert per_task["model_kwargs"]["exploration_steps"] == 6_000
+    both = resolve_config("spread", "quick", timesteps=50_000, timesteps_per_task=30_000, command="x")
+    assert (both["timesteps"], both["timesteps_per_task"]) == (50_000, 30_000)
+    assert transfer_specs(both)[0].planned_timesteps == 50_000  # the cap in all ends it before 4 x 30k
+    with pytest.raises(ValueError, match="timesteps_per_task must be an int >= 1"):
+        resolve_config("spread", "tiny", timesteps_per_task=0, command="x")
+    with pytest.raises(ValueError, match="RunSpec.timesteps must be a non-negative int"):
+        RunSpec(**{**transfer_specs(per_task)[0].to_dict(), "timesteps_per_task": None})
+    with pytest.raises(ValueError, match="RunSpec.timesteps_per_task must be an int >= 1"):
+        RunSpec(**{**transfer_specs(per_task)[0].to_dict(), "timesteps_per_task": 0})
+    # a spec without a budget per task keeps its dict (the committed results' specs), one with it round-trips
+    assert "timesteps_per_task" not in transfer_specs(alone)[0].to_dict()
+    spec = transfer_specs(per_task)[0]
+    assert RunSpec.from_dict(json.loads(json.dumps(spec.to_dict()))) == spec
+
+    # the command line: --timesteps-per-task sets it for any profile
+    configs = []
+
+    def capture(out, config, **_):
+        configs.append(config)
+        raise _Resolved
+
+    monkeypatch.setattr(suite, "transfer_benchmark", capture)
+    monkeypatch.setenv("SB3_MATTAR_CHECKPOINT_S", "600")  # main() sets it for its workers; restored afterwards
+    for argv in (["--profile", "tiny", "--timesteps-per-task", "3e3"], ["--timesteps-per-task", "1e5", "--timesteps", "3e5"]):
+        with pytest.raises(_Resolved):
+            main(["transfer", *argv, "--out", str(tmp_path / "x")])
+    assert [(c["profile"], c["timesteps"], c["timesteps_per_task"]) for c in configs] == [
+        ("tiny", None, 3_000),
+        ("paper", 300_000, 100_000),
+    ]
+
+
+def test_the_report_says_which_budget_the_runs_used(tmp_path):
+    per_task = tiny_config(timesteps_per_task=600)
+    transfer_benchmark(str(tmp_path / "per_task"), per_task, run_fn=fake_transfer_run, progress=False)
+    check_transfer_outputs(str(tmp_path / "per_task"), per_task)
+    with open(tmp_path / "per_task" / "report.md") as f:
+        report = f.read()
+    assert "Budget: 1 seed(s), 600 env steps per source task per run," in report
+    assert "Training budget: 600 env steps per source task per run (`--timesteps-per-task`): each source task stops" in report
+    # each run's steps and updates on each source, from its figures
+    table = report.split("## Env steps and updates per source task")[1].split("\n## ")[0]
+    for result in stored_results(str(tmp_path / "per_task")):
+        figures = result["figures"]
+        steps, updates = figures["task_timesteps"], figures["task_updates"]
+        label = METHODS[result["spec"]["method"]].label
+        cells = " | ".join(f"{steps[s]:,} ({updates[s]:,} updates)" for s in per_task["sources"])
+        assert f"| {label} | {result['spec']['seed']} | {cells} |" in table, table
+    in_all = tiny_config()
+    transfer_benchmark(str(tmp_path / "in_all"), in_all, run_fn=fake_transfer_run, progress=False)
+    with open(tmp_path / "in_all" / "report.md") as f:
+        report = f.read()
+    assert "Budget: 1 seed(s), 2,000 training steps in all per run," in report
+    assert "Training budget: 2,000 training steps in all per run (`--timesteps`): the sources take turns" in report
+    both = tiny_config(timesteps=1_000, timesteps_per_task=600)
+    transfer_benchmark(str(tmp_path / "both"), both, run_fn=fake_transfer_run, progress=False)
+    with open(tmp_path / "both" / "report.md") as f:
+        text = "600 env steps per source task and at most 1,000 in all per run (`--timesteps-per-task` and `--timesteps`)"
+        assert text in f.read()
+
+
+def test_the_committed_results_without_counts_per_task_still_make_a_report():
+    """docs/results/ holds runs whose specs and figures have no budget per task: they read as a budget in all."""
+    folder = ROOT / "docs" / "results" / "spread_paper"
+    with open(folder / "config.json") as f:
+        config = json.load(f)
+    results = [json.loads(path.read_text()) for path in sorted(folder.glob("*_result.json"))]
+    assert results and all(RunSpec(**r["spec"]).timesteps_per_task is None for r in results)
+    summary = summarise_transfer(results)
+    assert all(run["task_timesteps"] is None for entry in summary.values() for run in entry["training"])
+    report = transfer_report(summary, config)
+    assert "Budget: 3 seed(s), 2,000,000 training steps in all per run," in report
+    assert report.split("## Env steps and updates per source task")[1].split("\n## ")[0].strip() == "n/a"
+
+
 def test_transfer_grid_tables_and_resume(tmp_path):
     out = str(tmp_path / "spread")
     config = tiny_config(seeds=2)
@@ -390,6 +497,10 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys, monkeypatch):
         assert result["figures"]["num_timesteps"] >= config["timesteps"]
         # collection throughput: every phase-2 step was collected by the family's batched numpy core
         throughput = result["figures"]["throughput"]
+        # a budget in all: each source's own steps and updates are recorded all the same
+        task_steps, task_updates = result["figures"]["task_timesteps"], result["figures"]["task_updates"]
+        assert set(task_steps) == set(task_updates) == set(config["sources"])
+        assert sum(task_steps.values()) == result["figures"]["num_timesteps"] and min(task_updates.values()) > 0
         assert set(throughput["vec_env"].values()) == {"TeamVecEnv[SpreadCore]"}
         assert throughput["collect"]["env_steps"] == result["figures"]["num_timesteps"]
         assert throughput["collect"]["env_steps_per_s"] > 0 and throughput["train_env_steps_per_s"] > 0
@@ -475,6 +586,38 @@ def test_real_tiny_transfer_end_to_end(tmp_path, capsys, monkeypatch):
         main([*args[:-2], "--finetune-eps", "1.5", "--out", str(tmp_path / "bad")])
 
 
+def test_real_tiny_run_with_a_budget_per_task_stops_each_task_at_its_own_steps(tmp_path):
+    """The real MATTAR through the command line, the tiny profile with --timesteps-per-task: each source collects
+    its own budget (within the rollout that reaches it) while the other goes on, and trained.json says so."""
+    from sb3_mattar.benchmark.runs import TRAINED_FILE, load_model
+
+    out, budget = str(tmp_path / "per_task"), 650
+    argv = ["transfer", "--profile", "tiny", "--methods", "no_task_rep", "--timesteps-per-task", str(budget)]
+    assert main([*argv, "--out", out, "--no-progress"]) == 0
+    folder = os.path.join(out, "runs", "no_task_rep_seed0")
+    with open(os.path.join(folder, TRAINED_FILE)) as f:
+        trained = json.load(f)
+    assert trained["spec"]["timesteps_per_task"] == budget and trained["spec"]["timesteps"] is None
+    steps, updates = trained["task_timesteps"], trained["task_updates"]
+    sources = ["mattar/Spread-2-v0", "mattar/Spread-4-v0"]
+    assert set(steps) == set(updates) == set(sources)
+    model = load_model(os.path.join(folder, "model.zip"))
+    for task in sources:
+        # a rollout finishes its n_envs episodes: a task ends within one rollout past its budget
+        rollout = model.n_envs * model.get_task(task).episode_limit
+        assert budget <= steps[task] < budget + rollout, (task, steps[task], rollout)
+        assert updates[task] > 0
+    assert trained["num_timesteps"] == sum(steps.values()) and trained["n_updates"] >= max(updates.values())
+    assert trained["curve"]["steps"][-1] == trained["num_timesteps"]  # the curve reaches the final policy
+    (result,) = stored_results(out)
+    assert result["figures"]["task_timesteps"] == steps and result["figures"]["task_updates"] == updates
+    with open(os.path.join(out, "report.md")) as f:
+        report = f.read()
+    assert f"Budget: 1 seed(s), {budget} env steps per source task per run," in report
+    row = f"| w/o task rep. | 0 | {steps[sources[0]]:,} ({updates[sources[0]]:,} updates) | {steps[sources[1]]:,} "
+    assert row in report
+
+
 def test_navigation_case_study_section(tmp_path):
     out = str(tmp_path / "nav")
     config = resolve_config("navigation", "tiny", command="test")
@@ -514,7 +657,9 @@ def test_cli_help_shows_defaults_profiles_and_families(capsys):
         assert f"\n  {profile}" in out, profile
     for family in ("spread", "gather", "navigation", "smax-marines", "smax-sz"):
         assert f"\n  {family} " in out, family
-    assert "5 seed(s), 2,000,000 training steps, 50,000 adaptation steps" in out
+    assert "5 seed(s), 2,000,000 env steps per source task, 50,000 adaptation steps" in out
+    assert "2 seed(s), 100,000 training steps in all, 5,000 adaptation steps" in out
+    assert "--timesteps-per-task" in out
 
 
 def test_git_commit_is_the_one_the_process_started_with(monkeypatch):

@@ -252,7 +252,8 @@ PROFILES: dict[str, Profile] = {
             # a quarter of the authors' updates per episode: with four sources sharing 2M steps one update per
             # episode was ~4 h per run here, a quarter fit 90 min, and per wall-clock second it learnt more
             # (docs/results.md, "Learning the sources"); the library default stays the authors' 1
-            model_kwargs={"gradient_steps": 0.25},
+            # epsilon anneals over the authors' epsilon_anneal_time, 50k env steps on each task (the library's default)
+            model_kwargs={"gradient_steps": 0.25, "exploration_steps": 50_000},
             family_kwargs={
                 # with Spread's own settings one update per episode (SPREAD_KWARGS) learnt Spread-4 more per
                 # wall-clock second than a quarter, under a 90-minute cap per run (docs/results.md, "The
@@ -264,8 +265,6 @@ PROFILES: dict[str, Profile] = {
                 "smax-marines": {"obs_dtype": "float16"},
                 "smax-sz": {"obs_dtype": "float16"},
             },
-            # 50k of each task's 2M steps: the authors' epsilon_anneal_time (and the library's default)
-            exploration_fraction=0.025,
             note=(
                 "paper: the paper's budget (2M env steps per source task, 5 seeds, 50k adaptation steps, 32 episodes), "
                 "with 0.25 updates per collected episode (the authors': 1) except on Spread (1)."
