@@ -12,7 +12,14 @@ import time
 import pytest
 
 from sb3_mattar.benchmark.finetune_runs import finetune_run
-from sb3_mattar.benchmark.runs import CHECKPOINT_ENV, CHECKPOINT_FILE, TRAINED_FILE, checkpoint_interval_s, transfer_run
+from sb3_mattar.benchmark.runs import (
+    CHECKPOINT_ENV,
+    CHECKPOINT_FILE,
+    PROGRESS_FILE,
+    TRAINED_FILE,
+    checkpoint_interval_s,
+    transfer_run,
+)
 from sb3_mattar.benchmark.spec import RunSpec
 from sb3_mattar.mattar.mattar import MATTAR
 
@@ -103,6 +110,34 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
     assert resumed["eval"] == expected["eval"]
     assert resumed["task_reps"] == expected["task_reps"]
     assert not os.path.exists(checkpoint), "the checkpoint (buffers) is removed once the model is saved"
+
+
+def test_killed_run_with_a_budget_per_task_resumes_to_the_uninterrupted_counts(tmp_path, monkeypatch):
+    """Each source's own steps count across the kill: the resumed run ends with the uninterrupted run's steps and
+    updates on every task, each within one rollout past its budget."""
+    budget = 1_550
+    spec = RunSpec(**{**SPEC, "method": "no_task_rep", "unseen": [], "timesteps": None, "timesteps_per_task": budget})
+    killed, reference = str(tmp_path / "killed"), str(tmp_path / "reference")
+    checkpoint = _killed_mid_run(_CHILD, spec, killed)
+    at_kill = MATTAR.load_checkpoint(checkpoint, env=list(spec.sources))
+    assert all(0 < n < budget for n in at_kill.task_timesteps.values()), at_kill.task_timesteps
+
+    monkeypatch.setenv(CHECKPOINT_ENV, "0.001")
+    transfer_run(spec, reference)  # the uninterrupted run
+    resumed = transfer_run(spec, killed)
+    got, want = _trained(killed), _trained(reference)
+    assert got["resumes"] == 1 and want["resumes"] == 0
+    for key in ("task_timesteps", "task_updates", "num_timesteps", "n_updates", "buffer_episodes", "curve"):
+        assert got[key] == want[key], key
+    rollout = SPEC["model_kwargs"]["n_envs"] * at_kill.get_task(spec.sources[0]).episode_limit
+    assert set(want["task_timesteps"]) == set(spec.sources)
+    assert all(budget <= n < budget + rollout for n in want["task_timesteps"].values()), want["task_timesteps"]
+    assert want["num_timesteps"] == sum(want["task_timesteps"].values()) and min(want["task_updates"].values()) > 0
+    assert resumed["task_timesteps"] == got["task_timesteps"] and resumed["task_updates"] == got["task_updates"]
+    # the progress file counts towards the sources' budgets together, and shows each task's own steps
+    with open(os.path.join(killed, PROGRESS_FILE)) as f:
+        progress = json.load(f)
+    assert progress["total"] == budget * len(spec.sources) and set(progress["task_steps"]) == set(spec.sources)
 
 
 def test_checkpoint_of_another_spec_is_not_resumed(tmp_path, monkeypatch):

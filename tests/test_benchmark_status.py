@@ -81,6 +81,30 @@ def test_status_reads_every_state_of_a_run(tmp_path):
     assert "checkpoint.stale-20261217-101010.zip is a checkpoint of another spec" in text
 
 
+def test_status_of_a_grid_with_a_budget_per_task(tmp_path):
+    """With a budget per source task (no cap in all) a run's total is the sources' budgets together, and each
+    source's own steps are shown against its budget."""
+    out = str(tmp_path / "grid")
+    config = resolve_config("spread", "tiny", sources=["2", "3"], unseen=["4"], timesteps_per_task=1_500)
+    write_json(os.path.join(out, CONFIG_FILE), config)
+    specs = {spec.name: spec for spec in transfer_specs(config)}
+    rows = {row["name"]: row for row in grid_status(out)["runs"]}
+    assert rows["mattar_seed0"]["total"] == 3_000 and rows["mattar_seed0"]["timesteps_per_task"] == 1_500
+    task_steps = {"mattar/Spread-2-v0": 1_600, "mattar/Spread-3-v0": 700}
+    progress = {"steps": 2_300, "total": 3_000, "task_steps": task_steps}
+    write_json(os.path.join(run_dir(out, specs["mattar_seed0"]), PROGRESS_FILE), progress)
+    trained = {"spec": specs["no_task_rep_seed0"].to_dict(), "num_timesteps": 3_100, "timing_s": {}, "curve": None}
+    trained["task_timesteps"] = {"mattar/Spread-2-v0": 1_550, "mattar/Spread-3-v0": 1_550}
+    write_json(os.path.join(run_dir(out, specs["no_task_rep_seed0"]), TRAINED_FILE), trained)
+    status = grid_status(out)
+    rows = {row["name"]: row for row in status["runs"]}
+    assert rows["mattar_seed0"]["task_steps"] == task_steps
+    assert rows["no_task_rep_seed0"]["task_steps"] == trained["task_timesteps"]
+    text = format_status(status)
+    assert "| mattar_seed0 | started | 2300 / 3000; per task 2 1600, 3 700 / 1500 (0 min ago) |" in text
+    assert "| no_task_rep_seed0 | adapting | 3100 / 3000; per task 2 1550, 3 1550 / 1500 |" in text
+
+
 def test_status_flags_a_checkpoint_of_another_spec(tmp_path):
     out, _, specs = _grid(tmp_path)
     folder = run_dir(out, specs[0])

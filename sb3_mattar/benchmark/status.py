@@ -62,7 +62,8 @@ def _checkpoint_state(path: str, spec: RunSpec) -> dict[str, Any]:
 def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str, Any]:
     """The state of one run from the files in its ``folder``.
 
-    :return: ``name``, ``state`` (one of :data:`STATES`) and what the files tell: ``steps`` / ``total``,
+    :return: ``name``, ``state`` (one of :data:`STATES`) and what the files tell: ``steps`` / ``total`` (the steps
+        the training is planned to take in all), ``task_steps`` (each source's own) / ``timesteps_per_task``,
         ``policy_train_s`` / ``max_train_s``, ``resumes``, ``checkpoint_age_s``, ``progress_age_s``,
         ``last_point`` (the last learning-curve point), ``stale`` (checkpoints set aside) and ``holder``
         (the host and process id running it now, where one holds its claim).
@@ -168,6 +169,9 @@ def format_status(status: dict[str, Any]) -> str:
         if point:
             curve = f"@{_k(point['steps'])}: " + ", ".join(f"{_task_label(t)} {s:.2f}" for t, s in point["success"].items())
         steps = f"{_k(r.get('steps'))} / {_k(r['total'])}" if r.get("steps") is not None else "-"
+        if r.get("timesteps_per_task") and r.get("task_steps"):  # where each source stands against its own budget
+            each = ", ".join(f"{_task_label(task)} {_k(n)}" for task, n in r["task_steps"].items())
+            steps += f"; per task {each} / {_k(r['timesteps_per_task'])}"
         if r.get("progress_age_s") is not None:
             steps += f" ({_minutes(r['progress_age_s'])} ago)"
         resumes = "-" if r.get("resumes") is None else str(r["resumes"])
