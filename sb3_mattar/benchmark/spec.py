@@ -100,8 +100,9 @@ class RunSpec:
 
     @property
     def planned_timesteps(self) -> int:
-        """Env steps the training on the sources takes: ``timesteps``, or fewer when the sources' own budgets
-        (``n_sources x timesteps_per_task``) end it first (each task's last rollout may pass its budget)."""
+        """Env steps the training on the sources is planned to take (the progress files' total): ``timesteps``, or
+        the sources' own budgets together (``n_sources x timesteps_per_task``) where they are fewer. A task's last
+        rollout finishes its episodes, so a run with a budget per task ends a little past it."""
         budgets = None if self.timesteps_per_task is None else self.timesteps_per_task * len(self.sources)
         return min(n for n in (self.timesteps, budgets) if n is not None)
 
