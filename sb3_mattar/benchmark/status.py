@@ -62,13 +62,16 @@ def _checkpoint_state(path: str, spec: RunSpec) -> dict[str, Any]:
 def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str, Any]:
     """The state of one run from the files in its ``folder``.
 
-    :return: ``name``, ``state`` (one of :data:`STATES`) and what the files tell: ``steps`` / ``total``,
+    :return: ``name``, ``state`` (one of :data:`STATES`) and what the files tell: ``steps`` / ``total`` (the steps
+        the training is planned to take in all), ``task_steps`` (each source's own) / ``timesteps_per_task``,
         ``policy_train_s`` / ``max_train_s``, ``resumes``, ``checkpoint_age_s``, ``progress_age_s``,
         ``last_point`` (the last learning-curve point), ``stale`` (checkpoints set aside) and ``holder``
         (the host and process id running it now, where one holds its claim).
     """
     now = time.time() if now is None else now
-    row: dict[str, Any] = {"name": spec.name, "state": "not started", "total": spec.timesteps, "max_train_s": spec.max_train_s}
+    total = spec.planned_timesteps if spec.kind == "transfer" else spec.finetune_steps
+    row: dict[str, Any] = {"name": spec.name, "state": "not started", "total": total, "max_train_s": spec.max_train_s}
+    row["timesteps_per_task"] = spec.timesteps_per_task if spec.kind == "transfer" else None
     if not os.path.isdir(folder):
         return row
     row["stale"] = sorted(name for name in os.listdir(folder) if name.startswith("checkpoint.stale-"))
@@ -80,6 +83,7 @@ def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str
     if trained is not None and trained.get("spec") == spec.to_dict():
         timing = trained.get("timing_s", {})
         row.update(steps=trained.get("num_timesteps"), policy_train_s=timing.get("policy_train"))
+        row.update(task_steps=trained.get("task_timesteps"))
         row.update(resumes=trained.get("resumes"), last_point=_last_point(trained.get("curve")))
         if row["state"] != "finished":
             row["state"] = "adapting"
@@ -89,7 +93,7 @@ def run_status(spec: RunSpec, folder: str, now: float | None = None) -> dict[str
     progress = _read_json(os.path.join(folder, PROGRESS_FILE))
     if progress is not None:
         age = _age_s(os.path.join(folder, PROGRESS_FILE), now)
-        row.update(state="started", steps=progress.get("steps"), progress_age_s=age)
+        row.update(state="started", steps=progress.get("steps"), progress_age_s=age, task_steps=progress.get("task_steps"))
         # a fine-tuning run: its own budget, and its curve so far (newer than its checkpoint's)
         row.update(total=progress.get("total", row["total"]), last_point=_last_point(progress.get("curve")))
     checkpoint = os.path.join(folder, CHECKPOINT_FILE)
@@ -165,6 +169,9 @@ def format_status(status: dict[str, Any]) -> str:
         if point:
             curve = f"@{_k(point['steps'])}: " + ", ".join(f"{_task_label(t)} {s:.2f}" for t, s in point["success"].items())
         steps = f"{_k(r.get('steps'))} / {_k(r['total'])}" if r.get("steps") is not None else "-"
+        if r.get("timesteps_per_task") and r.get("task_steps"):  # where each source stands against its own budget
+            each = ", ".join(f"{_task_label(task)} {_k(n)}" for task, n in r["task_steps"].items())
+            steps += f"; per task {each} / {_k(r['timesteps_per_task'])}"
         if r.get("progress_age_s") is not None:
             steps += f" ({_minutes(r['progress_age_s'])} ago)"
         resumes = "-" if r.get("resumes") is None else str(r["resumes"])
