@@ -17,6 +17,8 @@ from sb3_mattar.mattar.policies import PINPolicy
 
 def make_policy(env: MockTeamEnv, **kwargs) -> PINPolicy:
     th.manual_seed(0)
+    # the plain network unless a test asks for the previous action or the agent id (PINPolicy's defaults)
+    kwargs = {"agent_id_bits": 0, "last_action": False, **kwargs}
     return PINPolicy(env.observation_space, env.action_space, lambda _: 5e-4, layout=env.layout, **kwargs)
 
 
@@ -357,3 +359,9 @@ def test_acting_with_last_action_matches_the_training_pass(n_enemies):
     prev_seq = net.previous_actions(taken[:, :-1])  # the codes at steps 0..T-1
     q_seq, _ = net(obs, env.layout, z, prev_actions=prev_seq)
     assert th.allclose(th.cat(q_steps, dim=1), q_seq, atol=1e-5)
+
+
+def test_the_defaults_read_the_previous_action_and_a_4_bit_agent_id():
+    env = MockTeamEnv(n_agents=2)
+    net = PINPolicy(env.observation_space, env.action_space, lambda _: 5e-4, layout=env.layout).agent_net
+    assert net.last_action and net.agent_id_bits == 4
