@@ -49,7 +49,10 @@ def _jax_env(request: pytest.FixtureRequest, tmp_path) -> dict[str, str]:
 
 
 @needs_jaxmarl
-@pytest.mark.parametrize(("family", "unseen"), [("smax-marines", ["4m"]), ("smax-sz", None)])
+# the stalker/zealot family runs the same code as the marines' (slow: another three minutes of JIT and training)
+@pytest.mark.parametrize(
+    ("family", "unseen"), [("smax-marines", ["4m"]), pytest.param("smax-sz", None, marks=pytest.mark.slow)]
+)
 def test_smax_family_tiny_end_to_end(family, unseen, request, tmp_path):
     """Train, adapt, evaluate and report a SMAX family; every column, the paper's cells and the throughput."""
     out = str(tmp_path / family)

@@ -404,14 +404,14 @@ def test_navigation_unseen_goal_weights_nearest_sources(small_navigation):
     _check_unseen_goal(explainer, data, zs, k=3, steps=8_000, n_updates=200)
 
 
-@pytest.fixture(scope="module", params=[1, 3])
+@pytest.fixture(scope="module", params=[1, pytest.param(3, marks=pytest.mark.slow)])
 def ci_navigation(request):
     with _one_thread():
         return _navigation_explainer(steps=4_000, updates=200, batch_size=128, seed=request.param)
 
 
 def test_unseen_goals_weight_the_two_nearest_sources(ci_navigation):
-    """Issue 4's rule on all eight unseen goals, at a CI budget, for two phase-1 seeds.
+    """The rule on all eight unseen goals, at a CI budget, for two phase-1 seeds (the second one slow).
 
     At this budget mu is often almost one-hot (0.99 on one of the two nearest sources), and then
     the runner-up is noise (0.00-0.01). So: on every goal the two nearest sources hold >= 0.7 of mu,

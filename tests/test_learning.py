@@ -1,4 +1,5 @@
-"""MATTAR learns: Spread-2 with a short CI schedule, and a small sparse-reward task of our own at the defaults."""
+"""MATTAR learns: a tiny sparse-reward task in seconds (the default suite), Spread-2 with a short schedule and the
+sparse-reward task at the library's defaults (slow)."""
 
 from __future__ import annotations
 
@@ -30,6 +31,38 @@ def test_spread_2_learns():
     assert result["mean_length"] < untrained["mean_length"]
 
 
+def _rendezvous_envs(size: int, limit: int):
+    import warnings
+
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_mattar.common.team_env import TeamEnv
+    from tests._rendezvous import Rendezvous
+
+    def make() -> TeamEnv:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "declares no entity layout": the flat fallback is the point here
+            return TeamEnv(Rendezvous(size=size, max_steps=limit), episode_limit=limit)
+
+    return lambda: DummyVecEnv([make] * 8)
+
+
+def test_a_tiny_sparse_reward_task_is_learned_in_seconds():
+    """Two agents must meet on a corner of a 4x4 grid within 12 steps (reward 1 only then): a greedy success of
+    at most a few percent before training, >= 0.9 after 6k env steps (about 900 updates, 15-25 s)."""
+    envs = _rendezvous_envs(size=4, limit=12)
+    model = MATTAR(
+        "PINPolicy", envs(), use_task_rep=False, seed=0, batch_size=16, learning_rate=1e-3,
+        exploration_steps=3000, target_update_interval=50, buffer_size=500,
+    )  # fmt: skip
+    untrained = model.evaluate(envs(), n_episodes=64, seed=123)
+    model.learn(6000)
+    result = model.evaluate(envs(), n_episodes=64, seed=123)
+    assert untrained["success_rate"] <= 0.2
+    assert result["success_rate"] >= 0.9
+
+
+@pytest.mark.slow
 def test_a_small_sparse_reward_task_of_our_own_is_learned_at_the_defaults():
     """A 2-agent PettingZoo task the library has never seen (flat observations through TeamEnv's fallback,
     reward 1 only when both agents meet on the goal, 30-step limit, random success ~2%): >= 0.9 greedy

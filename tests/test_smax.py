@@ -278,6 +278,7 @@ def random_policy_result(env_id: str, n_episodes: int, seed: int) -> dict[str, f
     return {"success_rate": float(np.mean(successes[:n_episodes])), "mean_return": float(np.mean(returns[:n_episodes]))}
 
 
+@pytest.mark.slow
 @needs_jaxmarl
 def test_short_learning_run_on_3m_beats_random():
     from sb3_mattar import MATTAR
