@@ -11,6 +11,7 @@ were measured on) and ``mattar/Spread-4-v0``.
     python benchmarks/train_throughput.py --threads 1 --compare-with /tmp/base --rounds 3
     python benchmarks/train_throughput.py --tasks --source-sets spread gather   # only the four-source sets
     python benchmarks/train_throughput.py --tasks --source-sets spread --paper --steps 0 --compare-with /tmp/base --rounds 3
+    python benchmarks/train_throughput.py --tasks --source-sets spread --paper --steps 0 --autocast-dtype bfloat16
 
 The four-source sets (Spread and Gather 2/4/7/9, the paper's Tables 4 and 5) report ms per update on each
 task's own batch (the default ``update_schedule="per_task"``), ms per summed update (``"summed"``: a batch of
@@ -108,17 +109,29 @@ def _paper_family_kwargs(family: str) -> dict:
 
 
 def measure_sources(
-    family: str, threads: int, steps: int, n_envs: int, n_updates: int, seed: int = 0, paper: bool = False
+    family: str,
+    threads: int,
+    steps: int,
+    n_envs: int,
+    n_updates: int,
+    seed: int = 0,
+    paper: bool = False,
+    autocast_dtype: str | None = None,
 ) -> dict:
     """The four-source workload: ms per update on each task's own batch (``update_schedule="per_task"``),
     ms per summed update (one batch of every source), ms per acting step of ``n_envs`` teams, and env-steps/s
     in ``learn()`` at 1 and 0.25 updates per episode (skipped when ``steps`` is 0). No phase 1
     (``use_task_rep=False``): it is not what this measures. ``paper``: the paper profile's settings of the
-    family (Spread: batches capped at 128 agent-episodes), else batches of 32 episodes."""
+    family (Spread: batches capped at 128 agent-episodes), else batches of 32 episodes. ``autocast_dtype``: the
+    policy's ``autocast_dtype`` (None: fp32)."""
     th.set_num_threads(threads)
     tasks = SOURCE_SETS[family]
     extra = _paper_family_kwargs(family) if paper else {}
     out: dict = {"family": family, "tasks": tasks, "torch_threads": threads, "n_envs": n_envs, "settings": extra}
+    if autocast_dtype is not None:
+        # only for this copy: a baseline may predate the option
+        extra = {**extra, "policy_kwargs": {"autocast_dtype": autocast_dtype}}
+        out["autocast_dtype"] = autocast_dtype
     # fill every buffer past one batch without updating (a vanishing replay ratio owes no update yet)
     model = MATTAR(
         "PINPolicy",
@@ -230,6 +243,12 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--paper", action="store_true", help="four-source sets at the paper profile's family settings (Spread: batch cap)"
     )
+    parser.add_argument(
+        "--autocast-dtype",
+        default=None,
+        choices=["bfloat16"],
+        help="four-source sets: train this copy with PINPolicy(autocast_dtype=...) (the baseline stays fp32)",
+    )
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "train_throughput.json"))
     return parser
 
@@ -269,7 +288,15 @@ def source_sets(args: argparse.Namespace) -> tuple[list[dict], list[dict]]:
         for threads in args.threads:
             for _ in range(args.rounds if args.compare_with else 1):
                 base = sources_elsewhere(args.compare_with, family, threads, args) if args.compare_with else None
-                r = measure_sources(family, threads, args.steps, args.n_envs, max(2, args.updates // 10), paper=args.paper)
+                r = measure_sources(
+                    family,
+                    threads,
+                    args.steps,
+                    args.n_envs,
+                    max(2, args.updates // 10),
+                    paper=args.paper,
+                    autocast_dtype=args.autocast_dtype,
+                )
                 measured.append(r)
                 if base is not None:
                     speedup = {

@@ -115,16 +115,19 @@ def team_td_loss(
     obs, state, avail = (x.to(device) for x in (batch.obs, batch.state, batch.avail))
     actions, reward, terminated, filled = (x.to(device) for x in batch[3:])
     prev = policy.agent_net.previous_actions(actions)  # None unless the network reads them
-    q, _ = policy.agent_net(obs, layout, z, prev_actions=prev)  # [B, T+1, n, A], online over the whole sequence
-    q_taken = q[:, :-1].gather(-1, actions.unsqueeze(-1)).squeeze(-1)
-    q_tot = policy.mixer(q_taken, state[:, :-1], layout, z)
+    with policy.autocast():  # the networks' passes (PINPolicy's autocast_dtype); the loss below in fp32
+        q, _ = policy.agent_net(obs, layout, z, prev_actions=prev)  # [B, T+1, n, A], online over the whole sequence
+        q_taken = q[:, :-1].gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        q_tot = policy.mixer(q_taken, state[:, :-1], layout, z)
+        with th.no_grad():
+            q_target, _ = policy.agent_net_target(obs, layout, z, prev_actions=prev)
+            # double Q: the online network picks the next action among the available ones
+            next_actions = q[:, 1:].detach().masked_fill(~avail[:, 1:], MASKED_LOGIT).argmax(-1, keepdim=True)
+            q_next = q_target[:, 1:].gather(-1, next_actions).squeeze(-1)
+            target_tot = policy.mixer_target(q_next, state[:, 1:], layout, z)
+    q_tot = q_tot.float()
     with th.no_grad():
-        q_target, _ = policy.agent_net_target(obs, layout, z, prev_actions=prev)
-        # double Q: the online network picks the next action among the available ones
-        next_actions = q[:, 1:].detach().masked_fill(~avail[:, 1:], MASKED_LOGIT).argmax(-1, keepdim=True)
-        q_next = q_target[:, 1:].gather(-1, next_actions).squeeze(-1)
-        target_tot = policy.mixer_target(q_next, state[:, 1:], layout, z)
-        targets = td_targets(reward, terminated, filled, target_tot, gamma, td_lambda)
+        targets = td_targets(reward, terminated, filled, target_tot.float(), gamma, td_lambda)
     loss = masked_td_loss(q_tot, targets, filled, n_tasks)
     return loss, (q_tot.detach() * filled).sum() / filled.sum()
 

@@ -116,6 +116,7 @@ class _PooledAttention(th.autograd.Function):
     """
 
     @staticmethod
+    @th.amp.custom_fwd(device_type="cpu", cast_inputs=th.float32)  # memory-bound: reduced precision buys little here
     def forward(ctx, tokens: th.Tensor, weight: th.Tensor, qk: th.Tensor, present: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         # tokens [R, N, K] (with the bias columns, EntityEmbedding.augmented), weight [E, K], qk [R, H, E], present [R, N]
         rows, n_tokens, _ = tokens.shape
@@ -136,6 +137,7 @@ class _PooledAttention(th.autograd.Function):
         return pooled, weights.sum(-1)
 
     @staticmethod
+    @th.amp.custom_bwd(device_type="cpu")
     @th.autograd.function.once_differentiable
     def backward(ctx, grad_pooled: th.Tensor, grad_mass: th.Tensor) -> tuple[th.Tensor | None, ...]:
         tokens, weight, qk, weights = ctx.saved_tensors

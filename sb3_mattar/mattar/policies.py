@@ -6,6 +6,7 @@ copies and the optimizer; :meth:`PINPolicy.act` is one epsilon-greedy step of ``
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from typing import Any
 
@@ -19,6 +20,9 @@ from torch import nn
 from sb3_mattar.common.layout import EntityLayout
 from sb3_mattar.mattar.networks import MASKED_LOGIT, AgentNetwork, AttentionMixer
 from sb3_mattar.mattar.transitions import sample_masked_actions
+
+# the reduced precisions of ``PINPolicy(autocast_dtype=...)`` (None: fp32)
+AUTOCAST_DTYPES = (None, "bfloat16")
 
 
 class PINPolicy(BasePolicy):
@@ -41,6 +45,10 @@ class PINPolicy(BasePolicy):
     :param n_heads: heads of both attentions.
     :param agent_id_bits: width of the binary agent index in the agent network's input (0: none;
         the authors use 4). Lets agents break ties by index, e.g. who yields when two want one cell.
+    :param autocast_dtype: ``"bfloat16"`` runs the training forward passes (online and target networks) under
+        CPU autocast: matrix products in bf16, the GRU recurrence and the agent's entity attention in fp32, the
+        TD loss in fp32. Faster on CPUs with bf16 instructions; its effect on learning is not measured yet.
+        None (default): fp32 throughout. Acting is always fp32.
     :param optimizer_class: optimizer; Adam as EPyMARL's QMIX (pymarl's original uses
         ``th.optim.RMSprop``, which gets pymarl's ``alpha=0.99, eps=1e-5`` unless given other kwargs).
     :param optimizer_kwargs: optimizer arguments other than the learning rate.
@@ -62,6 +70,7 @@ class PINPolicy(BasePolicy):
         n_heads: int = 1,
         agent_id_bits: int = 4,
         last_action: bool = True,
+        autocast_dtype: str | None = None,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
@@ -70,6 +79,9 @@ class PINPolicy(BasePolicy):
         super().__init__(observation_space, action_space, optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs)
         if layout is None:
             raise ValueError("PINPolicy needs the entity layout of the task family (layout=...)")
+        if autocast_dtype not in AUTOCAST_DTYPES:
+            raise ValueError(f"autocast_dtype must be one of {sorted(AUTOCAST_DTYPES, key=str)}, got {autocast_dtype!r}")
+        self.autocast_dtype = autocast_dtype
         self.layout = layout if isinstance(layout, EntityLayout) else EntityLayout.from_dict(layout)
         self.use_task_rep = use_task_rep
         self.task_rep_dim = task_rep_dim
@@ -114,6 +126,14 @@ class PINPolicy(BasePolicy):
             kwargs["foreach"] = True
         return kwargs
 
+    def autocast(self) -> contextlib.AbstractContextManager:
+        """The context of the training forward passes: CPU autocast to ``autocast_dtype``, or nothing when None."""
+        if self.autocast_dtype is None:
+            return contextlib.nullcontext()
+        if self.device.type != "cpu":
+            raise ValueError(f"autocast_dtype={self.autocast_dtype!r} is for CPU training, the networks are on {self.device}")
+        return th.autocast("cpu", dtype=getattr(th, self.autocast_dtype))
+
     def online_parameters(self) -> list[nn.Parameter]:
         return [*self.agent_net.parameters(), *self.mixer.parameters()]
 
@@ -130,6 +150,7 @@ class PINPolicy(BasePolicy):
             use_task_rep=self.use_task_rep,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
+            autocast_dtype=self.autocast_dtype,
             **self.net_kwargs,
         )
         return data
