@@ -1,4 +1,5 @@
-"""The networks' fast paths compute the plain textbook functions: values and gradients of every parameter, in fp32."""
+"""The networks' fast paths compute the plain textbook functions (values and gradients of every parameter, in fp32), and
+the bf16 autocast option stays close to fp32."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ from test_policies import make_policy, random_obs
 
 from sb3_mattar.common.layout import EntityGroup
 from sb3_mattar.mattar import networks
+from sb3_mattar.mattar.buffers import EpisodeBatch
+from sb3_mattar.mattar.losses import team_td_loss
 from sb3_mattar.mattar.networks import EntityEmbedding, _state_tokens
 
 
@@ -176,3 +179,48 @@ def test_pooled_attention_equals_eager(chunk_bytes, monkeypatch):
     _assert_close(mass, reference_out[1], "mass")
     for i, (a, b) in enumerate(zip(ours, reference, strict=True)):
         _assert_close(a, b, f"gradient {i}")
+
+
+@pytest.mark.parametrize("chunk_bytes", [3000, 1 << 30])
+def test_bf16_autocast_loss_close_to_fp32(chunk_bytes, monkeypatch):
+    """``autocast_dtype="bfloat16"`` runs (chunked and eager attention), changes the computation, and gives the fp32
+    TD loss and gradients to within bf16 rounding; the loss itself is fp32."""
+    monkeypatch.setattr(networks, "_CHUNK_BYTES", chunk_bytes)
+    env = MockTeamEnv(n_agents=4, n_enemies=2)
+    policy = make_policy(env, attn_dim=16, use_task_rep=True)
+    obs, state = random_obs(env, batch=4, steps=7)
+    gen = th.Generator().manual_seed(1)
+    actions = th.randint(0, env.n_actions, (4, 6, 4), generator=gen)
+    filled = th.ones(4, 6)
+    filled[1, 4:] = 0.0
+    batch = EpisodeBatch(
+        obs,
+        state,
+        th.ones(4, 7, 4, env.n_actions, dtype=th.bool),
+        actions,
+        th.randn(4, 6, generator=gen),
+        th.zeros(4, 6),
+        filled,
+    )
+    z = th.randn(4, policy.z_dim, generator=gen)
+
+    def loss_and_grad(dtype: str | None) -> tuple[th.Tensor, th.Tensor]:
+        policy.autocast_dtype = dtype
+        loss, _ = team_td_loss(policy, batch, env.layout, z, gamma=0.95, td_lambda=0.0)
+        policy.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        return loss.detach(), th.cat([p.grad.flatten() for p in policy.online_parameters() if p.grad is not None])
+
+    loss32, grad32 = loss_and_grad(None)
+    loss16, grad16 = loss_and_grad("bfloat16")
+    assert loss16.dtype == th.float32 and grad16.dtype == th.float32
+    assert grad16.shape == grad32.shape
+    assert loss16 != loss32  # the passes did run in bf16
+    assert abs(loss16 - loss32) / loss32 < 1e-2
+    assert th.nn.functional.cosine_similarity(grad16, grad32, dim=0) > 0.999
+    assert (grad16 - grad32).norm() / grad32.norm() < 0.05
+
+
+def test_autocast_dtype_is_checked():
+    with pytest.raises(ValueError, match="autocast_dtype"):
+        make_policy(MockTeamEnv(n_agents=2), autocast_dtype="float8")
