@@ -46,8 +46,8 @@ class PINPolicy(BasePolicy):
     :param agent_id_bits: width of the binary agent index in the agent network's input (0: none;
         the authors use 4). Lets agents break ties by index, e.g. who yields when two want one cell.
     :param autocast_dtype: ``"bfloat16"`` runs the training forward passes (online and target networks) under
-        CPU autocast: matrix products in bf16, the GRU recurrence and the agent's entity attention in fp32, the
-        TD loss in fp32. Faster on CPUs with bf16 instructions; its effect on learning is not measured yet.
+        CPU autocast: matrix products in bf16 (the GRU's too; its state stays fp32), the agent's entity attention
+        and the TD loss in fp32. Faster on CPUs with bf16 instructions; its effect on learning is not measured yet.
         None (default): fp32 throughout. Acting is always fp32.
     :param optimizer_class: optimizer; Adam as EPyMARL's QMIX (pymarl's original uses
         ``th.optim.RMSprop``, which gets pymarl's ``alpha=0.99, eps=1e-5`` unless given other kwargs).
