@@ -250,6 +250,33 @@ class _Resolved(Exception):
     """Raised in place of running a grid: the test wants only its configuration."""
 
 
+def test_the_authors_preset_builds_their_learner_over_any_profile():
+    """--preset authors: RMSprop 5e-4, 1-step targets, gamma 0.99, 32 episodes for every task, a shuffled task order,
+    12 episodes then 12 updates per task, the limit step terminal; over Spread's own settings, under --model-kwargs."""
+    import torch as th
+
+    from sb3_mattar.benchmark.runs import new_model
+
+    config = resolve_config("spread", "tiny", preset="authors", model_kwargs={"buffer_size": 100}, command="x")
+    kwargs = config["model_kwargs"]
+    assert config["preset"] == "authors" and kwargs["buffer_size"] == 100  # the command's own option wins
+    assert (kwargs["gamma"], kwargs["learning_rate"], kwargs["batch_agents"]) == (0.99, 5e-4, None)  # not Spread's
+    json.dumps(config)  # a config is JSON
+    spec = transfer_specs(config)[0]
+    model = new_model(spec.sources, METHODS["mattar"], spec)
+    assert isinstance(model.policy.optimizer, th.optim.RMSprop)
+    assert model.policy.optimizer.defaults["alpha"] == 0.99 and model.policy.optimizer.defaults["eps"] == 1e-5
+    assert (model.td_lambda, model.gamma, model.max_grad_norm, model.n_envs) == (0.0, 0.99, 10.0, 12)
+    assert (model.task_order, model.timeout_as_terminal, model.update_schedule) == ("shuffled", True, "per_task")
+    assert all(model.task_batch_size(t) == 32 for t in spec.sources)
+    assert "preset" not in resolve_config("spread", "tiny", command="x")
+    from sb3_mattar.benchmark.cli import make_parser
+
+    assert make_parser().parse_args(["transfer", "--preset", "authors", "--out", "x"]).preset == "authors"
+    with pytest.raises(ValueError, match="unknown preset 'mine'; presets: \\['authors'\\]"):
+        resolve_config("spread", "tiny", preset="mine", command="x")
+
+
 def test_the_paper_profile_is_2m_env_steps_per_source_task(tmp_path, monkeypatch):
     """The authors' loop gives each source task its own 2M env steps (no cap in all) and anneals epsilon over 50k
     steps on each; the budget flags replace a profile's budget, alone or together."""

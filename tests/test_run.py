@@ -151,6 +151,29 @@ def test_updates_follow_episodes_or_env_steps():
         MATTAR("PINPolicy", tasks, update_unit="rollout", **FAST)
 
 
+def test_a_shuffled_task_order_visits_every_task_once_per_round():
+    tasks = ["mattar/Spread-2-v0", "mattar/Spread-3-v0", "mattar/Spread-4-v0"]
+    model = MATTAR("PINPolicy", tasks, task_order="shuffled", use_task_rep=False, **FAST)
+    visits: list[str] = []
+    original = model.collect_rollout
+
+    def recording(runner, callback):
+        visits.append(runner.info.task_id)
+        return original(runner, callback)
+
+    model.collect_rollout = recording
+    model.learn(1500)
+    rounds = [visits[k : k + 3] for k in range(0, len(visits) - len(visits) % 3, 3)]
+    assert len(rounds) >= 4 and all(sorted(r) == sorted(tasks) for r in rounds)
+    assert len({tuple(r) for r in rounds}) > 1  # the order changes between rounds
+    # the order is the seed's and the round's: another model of the same seed visits the tasks alike
+    assert [model._task_position(i, 3) for i in range(12)] == [
+        MATTAR("PINPolicy", tasks, task_order="shuffled", use_task_rep=False, **FAST)._task_position(i, 3) for i in range(12)
+    ]
+    with pytest.raises(ValueError, match="task_order"):
+        MATTAR("PINPolicy", tasks, task_order="random", **FAST)
+
+
 @pytest.mark.parametrize("timeout_as_terminal", [False, True])
 def test_the_time_limit_step_is_a_truncation_or_terminal(timeout_as_terminal):
     """Random play on Spread-4 mostly runs into the limit: a truncation bootstraps (not terminal), unless

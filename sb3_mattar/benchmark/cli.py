@@ -22,7 +22,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from sb3_mattar.benchmark.profiles import FAMILIES, METHODS, PROFILES
+from sb3_mattar.benchmark.profiles import FAMILIES, METHODS, PRESETS, PROFILES
 from sb3_mattar.benchmark.tables import budget_text
 
 
@@ -127,7 +127,14 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--curve-every", type=steps, help="env steps between learning-curve points, 0: none (default: the profile's)"
     )
-    parser.add_argument("--model-kwargs", type=json_dict, help="extra MATTAR constructor options as JSON")
+    parser.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="a learner as others ran it, over the profile's settings: 'authors' is the authors' pymarl learner and "
+        "multi-task loop (RMSprop 5e-4, 1-step targets, gamma 0.99, 32 episodes per batch, a shuffled task order, "
+        "12 episodes and 12 updates per task per round, the limit step stored as terminal)",
+    )
+    parser.add_argument("--model-kwargs", type=json_dict, help="extra MATTAR constructor options as JSON (over --preset)")
     parser.add_argument(
         "--out",
         required=True,
@@ -286,6 +293,7 @@ def _run(args: argparse.Namespace) -> int:
         "eval_episodes": args.eval_episodes,
         "curve_every": args.curve_every,
         "model_kwargs": args.model_kwargs,
+        "preset": args.preset,
         "command": args.command_line,
     }
     if not args.checkpoint_every > 0:

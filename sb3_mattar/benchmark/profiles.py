@@ -121,6 +121,41 @@ def paper_key(env_id: str) -> int | str:
 # sources"; the quick profile before and after: "Rerun on today's code").
 SPREAD_KWARGS: dict[str, Any] = {"gamma": 0.95, "learning_rate": 1e-3, "batch_agents": 128, "gradient_steps": 1}
 
+# Presets: a learner as someone else ran it, over any profile (``--preset``), on top of the profile's and the
+# family's settings and under the command's own ``--model-kwargs``.
+PRESETS: dict[str, dict[str, Any]] = {
+    # the authors' learner (LAMDA-RL/MATTAR's pymarl config and multi-task loop): RMSprop 5e-4 (alpha 0.99, eps
+    # 1e-5), gradient clip 10, gamma 0.99, 1-step double-Q targets, 32 episodes per batch for every task; each
+    # round visits the tasks in a new random order, 12 episodes then 12 updates of that task only; a target sync
+    # every 200 episodes over all tasks; epsilon 1 -> 0.05 over 50k steps; the limit step stored as terminal
+    "authors": {
+        "learning_rate": 5e-4,
+        "policy_kwargs": {"optimizer_class": "torch.optim.rmsprop:RMSprop"},
+        "max_grad_norm": 10.0,
+        "gamma": 0.99,
+        "td_lambda": 0.0,
+        "batch_size": 32,
+        "batch_agents": None,
+        "buffer_size": 5000,
+        "n_envs": 12,
+        "gradient_steps": 1,
+        "update_unit": "episode",
+        "update_schedule": "per_task",
+        "task_order": "shuffled",
+        "target_update_interval": 200,
+        "target_update_schedule": "global",
+        "exploration_steps": 50_000,
+        "timeout_as_terminal": True,
+    },
+}
+
+
+def get_preset(name: str) -> dict[str, Any]:
+    """A preset's MATTAR options by name (ValueError naming the presets for an unknown one)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; presets: {sorted(PRESETS)}")
+    return PRESETS[name]
+
 # ---------------------------------------------------------------------------------------------
 # Profiles
 # ---------------------------------------------------------------------------------------------

@@ -169,10 +169,22 @@ class ProgressFileCallback(BaseCallback):
 
 
 def new_model(tasks: Sequence[str], method: Method, spec: RunSpec) -> Any:
-    """A fresh MATTAR model for ``tasks`` with the method's options and the run's overrides."""
+    """A fresh MATTAR model for ``tasks`` with the method's options and the run's overrides.
+
+    A run's options are JSON: an optimizer class in ``policy_kwargs`` is named ``"module:qualname"`` (e.g.
+    ``"torch.optim.rmsprop:RMSprop"``) and must be a torch optimizer.
+    """
+    import torch as th
+
+    from sb3_mattar.common.serialization import resolve_class
     from sb3_mattar.mattar.mattar import MATTAR
 
-    return MATTAR("PINPolicy", list(tasks), seed=spec.seed, verbose=0, **method.kwargs, **spec.model_kwargs)
+    kwargs = {**method.kwargs, **spec.model_kwargs}
+    policy_kwargs = kwargs.get("policy_kwargs") or {}
+    if isinstance(policy_kwargs.get("optimizer_class"), str):
+        optimizer = resolve_class(policy_kwargs["optimizer_class"], (th.optim.Optimizer,), "policy_kwargs['optimizer_class']")
+        kwargs["policy_kwargs"] = {**policy_kwargs, "optimizer_class": optimizer}
+    return MATTAR("PINPolicy", list(tasks), seed=spec.seed, verbose=0, **kwargs)
 
 
 def source_budget(model: Any, spec: RunSpec) -> tuple[int, int | None]:

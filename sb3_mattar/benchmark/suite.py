@@ -27,7 +27,7 @@ from typing import Any
 from sb3_mattar.benchmark.finetune_runs import finetune_run
 from sb3_mattar.benchmark.paper import PAPER_BUDGET, PAPER_CASE_STUDY, PAPER_SOURCES, PAPER_TRANSFER, PAPER_WEIGHTS
 from sb3_mattar.benchmark.plots import plot_curves
-from sb3_mattar.benchmark.profiles import FINETUNE_VARIANTS, get_family, get_method, get_profile, task_label
+from sb3_mattar.benchmark.profiles import FINETUNE_VARIANTS, get_family, get_method, get_preset, get_profile, task_label
 from sb3_mattar.benchmark.runner import RunFn, run_grid
 from sb3_mattar.benchmark.runs import methods_to_train, transfer_run
 from sb3_mattar.benchmark.spec import RunSpec, git_commit, load_finished, package_versions, run_dir, write_json
@@ -60,6 +60,7 @@ def resolve_config(
     command: str | None = None,
     stop_when_solved: float | None = None,
     max_train_s: float | None = None,
+    preset: str | None = None,
 ) -> dict[str, Any]:
     """The full configuration of a benchmark: the profile's values, overridden by every given argument.
 
@@ -82,6 +83,8 @@ def resolve_config(
     :param stop_when_solved: end a run's training once every source reaches this success rate in two
         learning-curve points in a row (None: the full ``timesteps``).
     :param max_train_s: end a run's training once its policy has trained this many seconds (None: no cap).
+    :param preset: a learner of :data:`~sb3_mattar.benchmark.profiles.PRESETS` (``"authors"``), over the profile's
+        and the family's settings, under ``model_kwargs``.
     """
     fam, prof = get_family(family), get_profile(profile)
     sources = list(sources) if sources else list(fam.sources[: prof.max_sources])
@@ -104,9 +107,16 @@ def resolve_config(
         "curve_episodes": prof.curve_episodes,
         "finetune_steps": prof.finetune_steps if finetune_steps is None else finetune_steps,
         "methods": methods,
-        "model_kwargs": {**prof.model_kwargs, **prof.family_kwargs.get(fam.name, {}), **(model_kwargs or {})},
+        "model_kwargs": {
+            **prof.model_kwargs,
+            **prof.family_kwargs.get(fam.name, {}),
+            **(get_preset(preset) if preset else {}),
+            **(model_kwargs or {}),
+        },
         "command": command or shlex.join(["python", "-m", "sb3_mattar.benchmark", *sys.argv[1:]]),
     }
+    if preset is not None:
+        config["preset"] = preset
     if stop_when_solved is not None:
         config["stop_when_solved"] = stop_when_solved
     if max_train_s is not None:

@@ -78,6 +78,8 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         ``"step"`` (env steps: a task whose solved episodes last a few steps then buys no more updates than one with
         long episodes).
     :param update_schedule: ``"per_task"`` or ``"summed"`` (see above).
+    :param task_order: ``"round_robin"`` (the tasks in their order, round after round) or ``"shuffled"`` (each round
+        visits every task once in a new random order, as the authors' loop does).
     :param exploration_schedule: ``"per_task"`` (epsilon anneals over each task's own steps) or ``"global"``.
     :param target_update_schedule: ``"per_task"`` or ``"global"`` (the authors': over all tasks).
     :param optimizer_state: ``"shared"`` (one optimizer) or ``"per_task"``: each task's updates keep their own
@@ -112,6 +114,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         gradient_steps: float = 1.0,
         update_unit: str = "episode",
         update_schedule: str = "per_task",
+        task_order: str = "round_robin",
         exploration_schedule: str = "per_task",
         target_update_schedule: str = "global",
         optimizer_state: str = "shared",
@@ -165,6 +168,7 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         self.gradient_steps = gradient_steps
         self.update_unit = update_unit
         self.update_schedule = update_schedule
+        self.task_order = task_order
         self.exploration_schedule = exploration_schedule
         self.target_update_schedule = target_update_schedule
         self.optimizer_state = optimizer_state
@@ -386,14 +390,22 @@ class MultiTaskValueDecomposition(TeamAlgorithm, Resumable):
         return super()._init_callback([*given, ProgressLinesCallback("env steps (all tasks)")], progress_bar=False)
 
     def _next_runner(self, runners: list[TaskRunner]) -> TaskRunner | None:
-        """The next task of the round-robin that still has steps of its budget left (None: none has)."""
+        """The next task of the round that still has steps of its budget left (None: none has)."""
         for _ in range(len(runners)):
-            runner = runners[self._rollout_index % len(runners)]
+            runner = runners[self._task_position(self._rollout_index, len(runners))]
             if not self._has_budget(runner):
                 self._rollout_index += 1  # its turn passes to the next task
                 continue
             return runner
         return None
+
+    def _task_position(self, rollout_index: int, n_tasks: int) -> int:
+        """Which task rollout ``rollout_index`` visits: in order, or in the shuffled order of its round. The order
+        of a round is a function of the seed and the round alone, so a resumed run visits the tasks as before."""
+        round_index, k = divmod(rollout_index, n_tasks)
+        if self.task_order == "round_robin":
+            return k
+        return int(np.random.default_rng([self.seed or 0, round_index]).permutation(n_tasks)[k])
 
     def _has_budget(self, runner: TaskRunner) -> bool:
         return self._timesteps_per_task is None or runner.n_steps < self._timesteps_per_task
