@@ -17,6 +17,8 @@ from sb3_mattar.benchmark.runs import (
     CHECKPOINT_FILE,
     PROGRESS_FILE,
     TRAINED_FILE,
+    WARM_START_ENV,
+    WARM_START_FILE,
     checkpoint_interval_s,
     transfer_run,
 )
@@ -54,19 +56,22 @@ transfer_run(RunSpec(**json.loads(sys.argv[1])), sys.argv[2])
 """
 
 
-def _killed_mid_run(child_code: str, spec: RunSpec, folder: str, steps: int = 1_000) -> str:
-    """Run ``child_code`` on ``spec`` in a child process, SIGKILL it once its checkpoint is ``steps`` steps in.
+def _killed_mid_run(
+    child_code: str, spec: RunSpec, folder: str, steps: int = 1_000, file: str = CHECKPOINT_FILE, env: dict | None = None
+) -> str:
+    """Run ``child_code`` on ``spec`` in a child process, SIGKILL it once its checkpoint ``file`` is ``steps`` steps in.
 
+    :param env: environment variables of the child (default: a full checkpoint at every rollout start).
     :return: the checkpoint's path.
     """
     os.makedirs(folder)
     # a checkpoint at every rollout start: the kill lands between two of them
-    env = {**os.environ, CHECKPOINT_ENV: "0.001", "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, **(env or {CHECKPOINT_ENV: "0.001"}), "OMP_NUM_THREADS": "1"}
     env["PYTHONPATH"] = os.pathsep.join([os.getcwd(), *sys.path])
     child = subprocess.Popen(
         [sys.executable, "-c", child_code, json.dumps(spec.to_dict()), folder], env=env, stderr=subprocess.PIPE
     )
-    checkpoint = os.path.join(folder, CHECKPOINT_FILE)
+    checkpoint = os.path.join(folder, file)
     try:
         # the uninterrupted reference runs after the kill: run beside the child, on a loaded machine the
         # child could finish before the parent started watching it
@@ -110,6 +115,29 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
     assert resumed["eval"] == expected["eval"]
     assert resumed["task_reps"] == expected["task_reps"]
     assert not os.path.exists(checkpoint), "the checkpoint (buffers) is removed once the model is saved"
+
+
+def test_a_run_whose_machine_was_lost_goes_on_from_its_warm_start(tmp_path):
+    """Only the small warm start (no buffers) survived: the rerun goes on from its counters and curve, refills the
+    buffers from new episodes, ends at the budget and counts the warm start in trained.json."""
+    spec = RunSpec(**SPEC)
+    folder = str(tmp_path / "run")
+    # warm starts at every rollout start, no full checkpoint
+    warm = _killed_mid_run(_CHILD, spec, folder, file=WARM_START_FILE, env={CHECKPOINT_ENV: "1e9", WARM_START_ENV: "0.001"})
+    assert not os.path.exists(os.path.join(folder, CHECKPOINT_FILE))
+    with pytest.warns(UserWarning, match="holds no episode buffers"):
+        at_kill = MATTAR.load_checkpoint(warm)
+    steps_at_kill, curve_at_kill = at_kill.num_timesteps, at_kill.checkpoint_extra["curve"]
+    assert 1_000 <= steps_at_kill < spec.timesteps and curve_at_kill["steps"]
+
+    with pytest.warns(UserWarning, match="holds no episode buffers"):
+        transfer_run(spec, folder)
+    trained = _trained(folder)
+    assert trained["warm_starts"] == 1 and trained["resumes"] == 1
+    assert trained["num_timesteps"] >= spec.timesteps
+    assert trained["curve"]["steps"][: len(curve_at_kill["steps"])] == curve_at_kill["steps"]
+    assert trained["n_updates"] > at_kill._n_updates and sum(trained["buffer_episodes"].values()) > 0
+    assert not os.path.exists(warm), "the warm start is removed once the model is saved"
 
 
 def test_killed_run_with_a_budget_per_task_resumes_to_the_uninterrupted_counts(tmp_path, monkeypatch):

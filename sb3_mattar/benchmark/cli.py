@@ -151,6 +151,14 @@ def _common(parser: argparse.ArgumentParser) -> None:
         metavar="SECONDS",
         help="seconds between a run's training checkpoints; the same command continues a killed run from its last one",
     )
+    parser.add_argument(
+        "--warm-start-every",
+        type=float,
+        default=3600.0,
+        metavar="SECONDS",
+        help="seconds between a run's warm starts: warm_start.zip, a checkpoint without buffers (a few MB, small enough "
+        "to commit); a run whose checkpoint.zip is gone (a new machine) goes on from it, its buffers refilled",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -264,7 +272,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from sb3_mattar.benchmark.runs import CHECKPOINT_ENV
+    from sb3_mattar.benchmark.runs import CHECKPOINT_ENV, WARM_START_ENV
     from sb3_mattar.benchmark.suite import finetune_benchmark, rebuild_report, resolve_config, transfer_benchmark
 
     if args.command == "status":
@@ -300,6 +308,9 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--checkpoint-every must be > 0 seconds, got {args.checkpoint_every}")
     # an environment variable, so that every worker process (local or Ray) sees it
     os.environ[CHECKPOINT_ENV] = repr(args.checkpoint_every)
+    if not args.warm_start_every > 0:
+        raise ValueError(f"--warm-start-every must be > 0 seconds, got {args.warm_start_every}")
+    os.environ[WARM_START_ENV] = repr(args.warm_start_every)
     run = {"n_jobs": args.n_jobs, "backend": args.backend, "ray_address": args.ray_address, "force": args.force}
     run["progress"] = not args.no_progress
     cache = jax_cache_dir(args.family)

@@ -29,6 +29,11 @@ CHECKPOINT_FILE = "checkpoint.zip"
 # worker processes (local or Ray) see the same value.
 CHECKPOINT_ENV = "SB3_MATTAR_CHECKPOINT_S"
 DEFAULT_CHECKPOINT_S = 600.0
+# the warm start: a checkpoint without buffers (MBs, not GBs), small enough to commit, so that a new machine
+# can go on with a run whose full checkpoint was lost with the old one
+WARM_START_FILE = "warm_start.zip"
+WARM_START_ENV = "SB3_MATTAR_WARM_START_S"
+DEFAULT_WARM_START_S = 3600.0
 METRICS = ("success_rate", "mean_return", "mean_length")
 # Offset of the evaluation envs' seeds, so evaluation never replays the training envs' episodes.
 EVAL_SEED_OFFSET = 100_000
@@ -316,15 +321,24 @@ def transfer_run(spec: RunSpec, folder: str) -> dict[str, Any]:
 
 def checkpoint_interval_s() -> float:
     """Seconds between two training checkpoints: ``$SB3_MATTAR_CHECKPOINT_S``, else 600."""
-    text = os.environ.get(CHECKPOINT_ENV)
+    return _interval_s(CHECKPOINT_ENV, DEFAULT_CHECKPOINT_S)
+
+
+def warm_start_interval_s() -> float:
+    """Seconds between two warm-start checkpoints (no buffers): ``$SB3_MATTAR_WARM_START_S``, else 3600."""
+    return _interval_s(WARM_START_ENV, DEFAULT_WARM_START_S)
+
+
+def _interval_s(name: str, default: float) -> float:
+    text = os.environ.get(name)
     if text is None:
-        return DEFAULT_CHECKPOINT_S
+        return default
     try:
         value = float(text)
     except ValueError:
         value = -1.0
     if not value > 0:
-        raise ValueError(f"${CHECKPOINT_ENV} must be a number of seconds > 0, got {text!r}")
+        raise ValueError(f"${name} must be a number of seconds > 0, got {text!r}")
     return value
 
 
@@ -335,19 +349,27 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
     Every :func:`checkpoint_interval_s` seconds ``checkpoint.zip`` gets the whole training state
     (:meth:`MATTAR.save_checkpoint`: model, optimizer, targets, buffers, counters, RNG states) with
     the learning curve and the clock so far, written atomically. A rerun after a kill continues from
-    it, so the run loses at most one interval, and its result equals the uninterrupted run's. The
-    checkpoint (the buffers: up to GBs) is removed once the trained model is saved.
+    it, so the run loses at most one interval, and its result equals the uninterrupted run's.
+
+    Every :func:`warm_start_interval_s` seconds ``warm_start.zip`` gets the same without the buffers (a few MB: it
+    can be committed). A rerun that finds no ``checkpoint.zip`` (a new machine) goes on from it: the buffers refill
+    from new episodes, and ``trained.json`` counts it in ``warm_starts``. Both files are removed once the trained
+    model is saved.
 
     :return: the trained model and the ``trained.json`` content.
     """
     from sb3_mattar.mattar.checkpoint import MATTARCheckpointCallback
 
-    path = os.path.join(folder, CHECKPOINT_FILE)
+    path, warm_path = os.path.join(folder, CHECKPOINT_FILE), os.path.join(folder, WARM_START_FILE)
     curve = LearningCurveCallback(
         spec.sources, spec.curve_every, spec.curve_episodes, spec.seed + EVAL_SEED_OFFSET, spec.stop_when_solved
     )
     timer = CollectionTimer(curve)
     model, saved = resume_checkpoint(spec, path, spec.sources)
+    if model is None and not os.path.exists(path):
+        model, saved = resume_checkpoint(spec, warm_path, spec.sources)
+        if model is not None:
+            saved["warm_starts"] = int(saved.get("warm_starts", 0)) + 1
     if model is None:
         model, saved = new_model(spec.sources, method, spec), {"elapsed_s": 0.0, "resumes": 0}
     else:
@@ -359,15 +381,20 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
     def run_state() -> dict[str, Any]:
         elapsed = saved["elapsed_s"] + time.perf_counter() - start
         state = {"spec": spec.to_dict(), "curve": curve.state_dict(), "elapsed_s": elapsed, "resumes": saved["resumes"]}
+        state["warm_starts"] = saved.get("warm_starts", 0)
         return {**state, "collection": timer.state_dict(), "policy_train_s": clock.seconds()}
 
     checkpoint = MATTARCheckpointCallback(
         path, save_interval_s=checkpoint_interval_s(), save_on_training_end=False, extra=run_state
     )
+    warm_start = MATTARCheckpointCallback(
+        warm_path, save_interval_s=warm_start_interval_s(), save_on_training_end=False, extra=run_state, buffers=False
+    )
     if budget_left(model, spec) and not curve.solved() and not clock.reached():
         remaining, per_task = source_budget(model, spec)
         # the timer after the checkpoint: a checkpoint written at a rollout's start is not collection time
-        callbacks = CallbackList([curve, ProgressFileCallback(folder, spec.planned_timesteps), checkpoint, timer, clock])
+        progress = ProgressFileCallback(folder, spec.planned_timesteps)
+        callbacks = CallbackList([curve, progress, checkpoint, warm_start, timer, clock])
         reset = model.num_timesteps == 0
         model.learn(remaining, callback=callbacks, reset_num_timesteps=reset, timesteps_per_task=per_task)
     state = run_state()
@@ -385,14 +412,17 @@ def train_on_sources(spec: RunSpec, method: Method, folder: str) -> tuple[Any, d
         "task_updates": {task: int(n) for task, n in model.task_updates.items()},
         "buffer_episodes": {task: len(model.get_task_buffer(task)) for task in spec.sources},
         "resumes": state["resumes"],
+        # resumes from a warm start: the buffers were refilled from new episodes
+        "warm_starts": state["warm_starts"],
         "stopped_when_solved": curve.solved(),
         "stopped_by_time_cap": clock.reached(),
     }
     model.save(os.path.join(folder, MODEL_FILE))
     # if adapting or evaluating fails, a rerun starts from the trained model
     write_json(os.path.join(folder, TRAINED_FILE), trained)
-    if os.path.exists(path):
-        os.remove(path)
+    for done in (path, warm_path):
+        if os.path.exists(done):
+            os.remove(done)
     return model, trained
 
 

@@ -398,6 +398,7 @@ class MATTARCheckpointCallback(BaseCallback):
     :param save_on_training_end: also save when ``learn`` returns (or is interrupted).
     :param extra: called at every save; its JSON-able result is stored with the checkpoint
         (``model.checkpoint_extra`` after loading), e.g. the state of a learning-curve callback.
+    :param buffers: save the episode buffers too (False: a warm-start checkpoint, see ``save_checkpoint``).
     :param verbose: 1 prints a line per checkpoint.
     """
 
@@ -408,6 +409,7 @@ class MATTARCheckpointCallback(BaseCallback):
         save_interval_s: float | None = None,
         save_on_training_end: bool = True,
         extra: Callable[[], dict[str, Any]] | None = None,
+        buffers: bool = True,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
@@ -419,6 +421,7 @@ class MATTARCheckpointCallback(BaseCallback):
         self.save_freq, self.save_interval_s = save_freq, save_interval_s
         self.save_on_training_end = save_on_training_end
         self.extra = extra
+        self.buffers = buffers
         self.n_saves = 0
         self.last_save_timesteps: int | None = None
         self._due = False
@@ -444,7 +447,8 @@ class MATTARCheckpointCallback(BaseCallback):
 
     def save(self) -> pathlib.Path:
         """Write the checkpoint now."""
-        path = self.model.save_checkpoint(self.path, extra=self.extra() if self.extra is not None else None)
+        extra = self.extra() if self.extra is not None else None
+        path = self.model.save_checkpoint(self.path, extra=extra, buffers=self.buffers)
         self._due = False
         self._last_step, self._last_time = self.model.num_timesteps, time.monotonic()
         self.n_saves += 1
