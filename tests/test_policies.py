@@ -365,3 +365,29 @@ def test_the_defaults_read_the_previous_action_and_a_4_bit_agent_id():
     env = MockTeamEnv(n_agents=2)
     net = PINPolicy(env.observation_space, env.action_space, lambda _: 5e-4, layout=env.layout).agent_net
     assert net.last_action and net.agent_id_bits == 4
+
+
+@pytest.mark.parametrize("n_enemies", [0, 2])
+def test_z_at_the_last_layer_only_shifts_q_linearly(n_enemies):
+    """z_input="last_layer" (the authors' agent): the GRU never sees z, and Q is affine in z (only the heads' output
+    layers read it); the default feeds z to the GRU input and the heads' hidden layers, where Q is not affine in z."""
+    env = MockTeamEnv(n_agents=3, n_enemies=n_enemies)
+    obs, _ = random_obs(env, batch=2, steps=4)
+    z1, z2 = th.randn(2, 32), th.randn(2, 32)
+    last = make_policy(env, z_input="last_layer").agent_net
+    q = {name: last(obs, env.layout, z)[0] for name, z in (("0", th.zeros(2, 32)), ("1", z1), ("2", z2), ("12", z1 + z2))}
+    assert th.allclose(q["1"] + q["2"] - q["0"], q["12"], atol=1e-5)
+    assert not th.allclose(q["1"], q["0"], atol=1e-3)  # z does move Q
+    _, h1 = last(obs, env.layout, z1)
+    _, h2 = last(obs, env.layout, z2)
+    assert th.equal(h1, h2)
+    assert last.gru_in.in_dims[2] == 0 and last.basic_head.out_z.in_features == 32
+    # the authors' agent learns: z's output weights get a gradient
+    last(obs, env.layout, z1)[0].sum().backward()
+    assert last.basic_head.out_z.weight.grad.abs().sum() > 0
+    default = make_policy(env).agent_net
+    qd = {name: default(obs, env.layout, z)[0] for name, z in (("0", th.zeros(2, 32)), ("1", z1), ("2", z2), ("12", z1 + z2))}
+    assert not th.allclose(qd["1"] + qd["2"] - qd["0"], qd["12"], atol=1e-3)
+    assert not any("out_z" in key for key in default.state_dict())  # the default network's parameters as before
+    with pytest.raises(ValueError, match="z_input must be one of"):
+        make_policy(env, z_input="first")

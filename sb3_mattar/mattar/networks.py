@@ -36,6 +36,10 @@ def module_key(name: str) -> str:
     return name.replace(".", "_").replace(":", "__")
 
 
+# where the agent network reads z (AgentNetwork's z_input)
+Z_INPUTS = ("all", "last_layer")
+
+
 class CondLinear(nn.Module):
     """``Linear(concat(x_1, ..., x_k))`` computed as ``sum_i W_i x_i + b``.
 
@@ -64,15 +68,19 @@ class CondLinear(nn.Module):
 
 
 class CondMLP(nn.Module):
-    """Two-layer MLP on concatenated parts: ``Linear(ReLU(CondLinear(parts)))``."""
+    """Two-layer MLP on concatenated parts: ``Linear(ReLU(CondLinear(parts)))``, and with ``out_z_dim`` a part
+    that only the output layer reads: ``Linear(concat(ReLU(CondLinear(parts)), z_out))``."""
 
-    def __init__(self, in_dims: list[int], hidden: int, out_dim: int) -> None:
+    def __init__(self, in_dims: list[int], hidden: int, out_dim: int, out_z_dim: int = 0) -> None:
         super().__init__()
         self.inp = CondLinear(in_dims, hidden)
         self.out = nn.Linear(hidden, out_dim)
+        if out_z_dim:
+            self.out_z = nn.Linear(out_z_dim, out_dim, bias=False)
 
-    def forward(self, *xs: th.Tensor | None) -> th.Tensor:
-        return self.out(th.relu(self.inp(*xs)))
+    def forward(self, *xs: th.Tensor | None, z_out: th.Tensor | None = None) -> th.Tensor:
+        y = self.out(th.relu(self.inp(*xs)))
+        return y + self.out_z(z_out) if z_out is not None and hasattr(self, "out_z") else y
 
 
 def _present(tokens: th.Tensor) -> th.Tensor:
@@ -310,7 +318,8 @@ class AgentNetwork(nn.Module):
     of their type; the own embedding queries the others' (:class:`EntityAttention`). ``[own
     embedding, h, z]`` goes through a linear layer + ReLU (as pymarl's RNN agent) into the GRU; the
     heads read ``[GRU output, z]`` (basic actions) and ``[target embedding, GRU output, z]`` (one Q
-    value per target token).
+    value per target token). With ``z_input="last_layer"`` (the authors' agent) z enters only the heads'
+    output layers: the GRU and the heads' hidden layers never see it, so z shifts Q values by a linear term.
 
     :param layout: layout of one task of the family (token widths, action structure).
     :param z_dim: task representation size, 0 for no z input.
@@ -324,6 +333,8 @@ class AgentNetwork(nn.Module):
         basic action, or "acted on a target", one-hot, nothing at an episode's first step. The
         recurrent state then carries it (:meth:`split_state`). Lets an agent see that its move
         failed, e.g. when two agents block each other.
+    :param z_input: where z enters: ``"all"`` (the GRU input and the heads) or ``"last_layer"`` (the heads'
+        output layers only, as the authors' agent).
     """
 
     def __init__(
@@ -336,9 +347,15 @@ class AgentNetwork(nn.Module):
         n_heads: int = 1,
         agent_id_bits: int = 0,
         last_action: bool = False,
+        z_input: str = "all",
     ) -> None:
         super().__init__()
+        if z_input not in Z_INPUTS:
+            raise ValueError(f"z_input must be one of {list(Z_INPUTS)}, got {z_input!r}")
         self.z_dim, self.hidden_dim, self.n_heads = z_dim, hidden_dim, n_heads
+        self.z_input = z_input
+        # the z read by the GRU input and the heads' hidden layers, and the z read by the heads' output layers
+        z_in, z_out = (z_dim, 0) if z_input == "all" else (0, z_dim)
         self.agent_id_bits, self.last_action = agent_id_bits, last_action
         self.n_basic_actions = layout.n_basic_actions
         own_in = layout.own_width + layout.obs_global + agent_id_bits
@@ -351,13 +368,13 @@ class AgentNetwork(nn.Module):
         if self.has_entities:
             self.entities = EntityEmbedding(layout.obs_groups, embed_dim)
             self.attention = EntityAttention(embed_dim, embed_dim, attn_dim, n_heads, embed_dim)
-        self.gru_in = CondLinear([embed_dim, embed_dim, z_dim], hidden_dim)
+        self.gru_in = CondLinear([embed_dim, embed_dim, z_in], hidden_dim)
         self.gru = nn.GRU(hidden_dim, hidden_dim)
-        self.basic_head = CondMLP([hidden_dim, z_dim], hidden_dim, layout.n_basic_actions)
+        self.basic_head = CondMLP([hidden_dim, z_in], hidden_dim, layout.n_basic_actions, out_z_dim=z_out)
         self.target_group = layout.target_group
         if self.target_group is not None:
             # a target's Q reads the target's entity embedding (the same MLP of its type)
-            self.target_head = CondMLP([embed_dim, hidden_dim, z_dim], hidden_dim, 1)
+            self.target_head = CondMLP([embed_dim, hidden_dim, z_in], hidden_dim, 1, out_z_dim=z_out)
 
     def agent_ids(self, n_agents: int, dtype: th.dtype) -> th.Tensor:
         """``[n_agents, agent_id_bits]``: agent i's index in binary, lowest bit first."""
@@ -430,6 +447,8 @@ class AgentNetwork(nn.Module):
             e_own = e_own + self.last_action_embed(codes.clamp(max=self.n_basic_actions + 1))
         e_own = th.relu(e_own)
         z_seq = z[:, None, None, :] if (self.z_dim and z is not None) else None  # broadcasts over T and agents
+        # z where z_input puts it: the GRU input and hidden layers, or the output layers only
+        z_hid, z_out = (z_seq, None) if self.z_input == "all" else (None, z_seq)
         x = self.gru_in.parts[0](e_own)
         if self.has_entities:
             qk = nn.functional.linear(e_own, *self.attention.query_key_map()).view(b, t, n, self.n_heads, -1)
@@ -443,8 +462,8 @@ class AgentNetwork(nn.Module):
             # h feeds only gru_in: its value maps fold into gru_in's weight (one product at E per head)
             w_h, c_h = self.attention.folded_output(self.gru_in.parts[1].weight)
             x = x + nn.functional.linear(pooled.flatten(-2), w_h) + nn.functional.linear(mass, c_h)
-        if z_seq is not None:
-            x = x + self.gru_in.parts[2](z_seq)
+        if z_hid is not None:
+            x = x + self.gru_in.parts[2](z_hid)
         x = th.relu(x)
         # one nn.GRU call over the whole sequence, time-major (nn.GRU's own layout: no transposes inside):
         # [B, T, n, H] -> [T, B * n, H]; the output goes back as a view [B, T, n, H]
@@ -452,12 +471,12 @@ class AgentNetwork(nn.Module):
         out, hidden = self.gru(x, hidden)
         # contiguous for the heads: nn.Linear on the transposed view would fall back to a batched product
         g = out.view(t, b, n, self.hidden_dim).transpose(0, 1).contiguous()
-        q = self.basic_head(g, z_seq)
+        q = self.basic_head(g, z_hid, z_out=z_out)
         if self.target_group is not None and layout.n_targets > 0:
             # the targets' embeddings (the attention never holds them all: _PooledAttention)
             e_tgt = th.relu(self.entities.embed[module_key(self.target_group)](groups[self.target_group]))
-            z_tgt = z_seq.unsqueeze(-2) if z_seq is not None else None
-            q_tgt = self.target_head(e_tgt, g.unsqueeze(-2), z_tgt).squeeze(-1)
+            z_hid_tgt, z_out_tgt = (z.unsqueeze(-2) if z is not None else None for z in (z_hid, z_out))
+            q_tgt = self.target_head(e_tgt, g.unsqueeze(-2), z_hid_tgt, z_out=z_out_tgt).squeeze(-1)
             q = th.cat([q, q_tgt], dim=-1)
         return q, hidden
 

@@ -45,6 +45,9 @@ class PINPolicy(BasePolicy):
     :param n_heads: heads of both attentions.
     :param agent_id_bits: width of the binary agent index in the agent network's input (0: none;
         the authors use 4). Lets agents break ties by index, e.g. who yields when two want one cell.
+    :param last_action: the agent network also reads the agent's previous action.
+    :param z_input: where the agent network reads z: ``"all"`` (GRU input and heads) or ``"last_layer"`` (the
+        heads' output layers only, as the authors' agent).
     :param autocast_dtype: ``"bfloat16"`` runs the training forward passes (online and target networks) under
         CPU autocast: matrix products in bf16 (the GRU's too; its state stays fp32), the agent's entity attention
         and the TD loss in fp32. Faster on CPUs with bf16 instructions; its effect on learning is not measured yet.
@@ -70,6 +73,7 @@ class PINPolicy(BasePolicy):
         n_heads: int = 1,
         agent_id_bits: int = 4,
         last_action: bool = True,
+        z_input: str = "all",
         autocast_dtype: str | None = None,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -95,9 +99,10 @@ class PINPolicy(BasePolicy):
             "n_heads": n_heads,
             "agent_id_bits": agent_id_bits,
             "last_action": last_action,
+            "z_input": z_input,
         }
         attention = {"attn_dim": attn_dim, "n_heads": n_heads}
-        inputs = {"agent_id_bits": agent_id_bits, "last_action": last_action}
+        inputs = {"agent_id_bits": agent_id_bits, "last_action": last_action, "z_input": z_input}
         self.agent_net = AgentNetwork(self.layout, self.z_dim, embed_dim, hidden_dim, **attention, **inputs)
         self.mixer = AttentionMixer(self.layout, self.z_dim, mixing_embed_dim, hypernet_dim, **attention)
         self.agent_net_target = copy.deepcopy(self.agent_net)
