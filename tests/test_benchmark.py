@@ -265,6 +265,7 @@ def test_the_authors_preset_builds_their_learner_over_any_profile():
     spec = transfer_specs(config)[0]
     model = new_model(spec.sources, METHODS["mattar"], spec)
     assert isinstance(model.policy.optimizer, th.optim.RMSprop) and model.policy.agent_net.z_input == "last_layer"
+    assert model.policy.agent_net.attention_per_type
     assert model.policy.optimizer.defaults["alpha"] == 0.99 and model.policy.optimizer.defaults["eps"] == 1e-5
     assert (model.td_lambda, model.gamma, model.max_grad_norm, model.n_envs) == (0.0, 0.99, 10.0, 12)
     assert (model.task_order, model.timeout_as_terminal, model.update_schedule) == ("shuffled", True, "per_task")

@@ -391,3 +391,46 @@ def test_z_at_the_last_layer_only_shifts_q_linearly(n_enemies):
     assert not any("out_z" in key for key in default.state_dict())  # the default network's parameters as before
     with pytest.raises(ValueError, match="z_input must be one of"):
         make_policy(env, z_input="first")
+
+
+@pytest.mark.parametrize("n_heads", [1, 2])
+def test_attention_per_type_equals_its_textbook_form(n_heads):
+    """attention_per_type (the authors' agent): one textbook attention per entity type, each with its own softmax
+    over its own tokens, the summaries concatenated into the GRU input; on the cache-sized chunks and eagerly."""
+    from sb3_mattar.mattar import networks
+    from sb3_mattar.mattar.networks import _contiguous_split, module_key
+
+    env = MockTeamEnv(n_agents=3, n_enemies=2)
+    policy = make_policy(env, n_heads=n_heads, attn_dim=16, attention_per_type=True)
+    obs, _ = random_obs(env, batch=3, steps=5)
+    z = th.randn(3, policy.z_dim)
+    layout, net = env.layout, policy.agent_net
+    assert len(layout.obs_groups) >= 2 and not hasattr(net, "attention")
+    own, groups, glob = _contiguous_split(layout.split_obs(obs))
+    e_own = net.own(th.cat([own, glob], dim=-1) if layout.obs_global else own)
+    summaries = []
+    for g in layout.obs_groups:
+        emb = th.relu(net.entities.embed[module_key(g.name)](groups[g.name]))
+        present = groups[g.name].abs().sum(-1) > 0
+        summaries.append(_plain_attention(net.attentions[module_key(g.name)], e_own.unsqueeze(-2), emb, present).squeeze(-2))
+    z_seq = z[:, None, None, :].expand(*e_own.shape[:-1], -1)
+    w_in = th.cat([part.weight for part in net.gru_in.parts], dim=1)
+    x = th.relu(th.cat([e_own, *summaries, z_seq], -1) @ w_in.T + net.gru_in.parts[0].bias)
+    b, t, n, _ = obs.shape
+    out, _ = net.gru(x.transpose(0, 1).reshape(t, b * n, -1))
+    g_out = out.view(t, b, n, -1).transpose(0, 1)
+    e_enemy = th.relu(net.entities.embed[module_key(layout.target_group)](groups[layout.target_group]))
+    q_plain = th.cat([net.basic_head(g_out, z[:, None, None, :]),
+                      net.target_head(e_enemy, g_out.unsqueeze(-2), z[:, None, None, None, :]).squeeze(-1)], -1)  # fmt: skip
+    q_eager, _ = net(obs, layout, z)
+    assert th.allclose(q_eager, q_plain, atol=1e-5)
+    chunk = networks._CHUNK_BYTES
+    try:
+        networks._CHUNK_BYTES = 0  # every batch through the chunked attention
+        q_chunked, _ = net(obs, layout, z)
+    finally:
+        networks._CHUNK_BYTES = chunk
+    assert th.allclose(q_chunked, q_plain, atol=1e-5)
+    # its own parameters: one attention per type, a GRU input part per summary
+    assert set(net.attentions) == {module_key(g.name) for g in layout.obs_groups}
+    assert len(net.gru_in.parts) == 1 + len(layout.obs_groups) + 1

@@ -130,8 +130,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     # every 200 episodes over all tasks; epsilon 1 -> 0.05 over 50k steps; the limit step stored as terminal
     "authors": {
         "learning_rate": 5e-4,
-        # their agent reads z at its last layer only
-        "policy_kwargs": {"optimizer_class": "torch.optim.rmsprop:RMSprop", "z_input": "last_layer"},
+        # their agent: one attention per entity type, z read at its last layer only
+        "policy_kwargs": {
+            "optimizer_class": "torch.optim.rmsprop:RMSprop",
+            "z_input": "last_layer",
+            "attention_per_type": True,
+        },
         "max_grad_norm": 10.0,
         "gamma": 0.99,
         "td_lambda": 0.0,

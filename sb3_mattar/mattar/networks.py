@@ -335,6 +335,9 @@ class AgentNetwork(nn.Module):
         failed, e.g. when two agents block each other.
     :param z_input: where z enters: ``"all"`` (the GRU input and the heads) or ``"last_layer"`` (the heads'
         output layers only, as the authors' agent).
+    :param attention_per_type: one attention per entity type (allies, landmarks...), each with its own softmax
+        over its own tokens, their summaries concatenated into the GRU input, as the authors' agent; default one
+        attention over every token, whose landmark share then depends on the team size.
     """
 
     def __init__(
@@ -348,6 +351,7 @@ class AgentNetwork(nn.Module):
         agent_id_bits: int = 0,
         last_action: bool = False,
         z_input: str = "all",
+        attention_per_type: bool = False,
     ) -> None:
         super().__init__()
         if z_input not in Z_INPUTS:
@@ -365,10 +369,23 @@ class AgentNetwork(nn.Module):
             # row 0 (no previous action) stays zero, rows 1..A the basic actions, A+1 any target action
             self.last_action_embed = nn.Embedding(layout.n_basic_actions + 2, embed_dim, padding_idx=0)
         self.has_entities = len(layout.obs_groups) > 0
+        self.attention_per_type = attention_per_type
+        # the attentions and the token groups each one reads: one over all groups, or one per group
+        self.attention_groups = (
+            [(g,) for g in layout.obs_groups] if attention_per_type else [layout.obs_groups] if self.has_entities else []
+        )
         if self.has_entities:
             self.entities = EntityEmbedding(layout.obs_groups, embed_dim)
-            self.attention = EntityAttention(embed_dim, embed_dim, attn_dim, n_heads, embed_dim)
-        self.gru_in = CondLinear([embed_dim, embed_dim, z_in], hidden_dim)
+            if attention_per_type:
+                attention = {"attn_dim": attn_dim, "n_heads": n_heads, "value_dim": embed_dim}
+                self.attentions = nn.ModuleDict(
+                    {module_key(g.name): EntityAttention(embed_dim, embed_dim, **attention) for g in layout.obs_groups}
+                )
+            else:
+                self.attention = EntityAttention(embed_dim, embed_dim, attn_dim, n_heads, embed_dim)
+        # [own embedding, one summary per attention, z]
+        n_summaries = max(1, len(self.attention_groups))
+        self.gru_in = CondLinear([embed_dim, *[embed_dim] * n_summaries, z_in], hidden_dim)
         self.gru = nn.GRU(hidden_dim, hidden_dim)
         self.basic_head = CondMLP([hidden_dim, z_in], hidden_dim, layout.n_basic_actions, out_z_dim=z_out)
         self.target_group = layout.target_group
@@ -450,20 +467,23 @@ class AgentNetwork(nn.Module):
         # z where z_input puts it: the GRU input and hidden layers, or the output layers only
         z_hid, z_out = (z_seq, None) if self.z_input == "all" else (None, z_seq)
         x = self.gru_in.parts[0](e_own)
-        if self.has_entities:
-            qk = nn.functional.linear(e_own, *self.attention.query_key_map()).view(b, t, n, self.n_heads, -1)
-            n_tokens = sum(g.count for g in layout.obs_groups)
+        for k, family_groups in enumerate(self.attention_groups):
+            # this attention's groups of the task (counts are the task's), in the layout's order
+            task_groups = tuple(g for g in layout.obs_groups if any(g.name == f.name for f in family_groups))
+            attention = self.attentions[module_key(family_groups[0].name)] if self.attention_per_type else self.attention
+            qk = nn.functional.linear(e_own, *attention.query_key_map()).view(b, t, n, self.n_heads, -1)
+            n_tokens = sum(g.count for g in task_groups)
             if b * t * n * n_tokens * qk.shape[-1] * qk.element_size() > _CHUNK_BYTES:
-                pooled, mass = self.entities.attend(groups, layout.obs_groups, qk)  # [B, T, n, H, E], [B, T, n, H]
+                pooled, mass = self.entities.attend(groups, task_groups, qk)  # [B, T, n, H, E], [B, T, n, H]
             else:  # a few rows (acting): the embeddings fit in cache as they are, one product each is cheaper
-                emb, present = self.entities(groups, layout.obs_groups)  # [B, T, n, N, E]
-                weights = self.attention.weights(qk, emb, present)  # [B, T, n, H, N]
+                emb, present = self.entities(groups, task_groups)  # [B, T, n, N, E]
+                weights = attention.weights(qk, emb, present)  # [B, T, n, H, N]
                 pooled, mass = weights @ emb, weights.sum(-1)
             # h feeds only gru_in: its value maps fold into gru_in's weight (one product at E per head)
-            w_h, c_h = self.attention.folded_output(self.gru_in.parts[1].weight)
+            w_h, c_h = attention.folded_output(self.gru_in.parts[1 + k].weight)
             x = x + nn.functional.linear(pooled.flatten(-2), w_h) + nn.functional.linear(mass, c_h)
         if z_hid is not None:
-            x = x + self.gru_in.parts[2](z_hid)
+            x = x + self.gru_in.parts[-1](z_hid)
         x = th.relu(x)
         # one nn.GRU call over the whole sequence, time-major (nn.GRU's own layout: no transposes inside):
         # [B, T, n, H] -> [T, B * n, H]; the output goes back as a view [B, T, n, H]

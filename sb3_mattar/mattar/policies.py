@@ -48,6 +48,8 @@ class PINPolicy(BasePolicy):
     :param last_action: the agent network also reads the agent's previous action.
     :param z_input: where the agent network reads z: ``"all"`` (GRU input and heads) or ``"last_layer"`` (the
         heads' output layers only, as the authors' agent).
+    :param attention_per_type: one attention (and softmax) per entity type in the agent network, summaries
+        concatenated, as the authors' agent; default one attention over every token.
     :param autocast_dtype: ``"bfloat16"`` runs the training forward passes (online and target networks) under
         CPU autocast: matrix products in bf16 (the GRU's too; its state stays fp32), the agent's entity attention
         and the TD loss in fp32. Faster on CPUs with bf16 instructions; its effect on learning is not measured yet.
@@ -74,6 +76,7 @@ class PINPolicy(BasePolicy):
         agent_id_bits: int = 4,
         last_action: bool = True,
         z_input: str = "all",
+        attention_per_type: bool = False,
         autocast_dtype: str | None = None,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -100,9 +103,11 @@ class PINPolicy(BasePolicy):
             "agent_id_bits": agent_id_bits,
             "last_action": last_action,
             "z_input": z_input,
+            "attention_per_type": attention_per_type,
         }
         attention = {"attn_dim": attn_dim, "n_heads": n_heads}
         inputs = {"agent_id_bits": agent_id_bits, "last_action": last_action, "z_input": z_input}
+        inputs["attention_per_type"] = attention_per_type
         self.agent_net = AgentNetwork(self.layout, self.z_dim, embed_dim, hidden_dim, **attention, **inputs)
         self.mixer = AttentionMixer(self.layout, self.z_dim, mixing_embed_dim, hypernet_dim, **attention)
         self.agent_net_target = copy.deepcopy(self.agent_net)
