@@ -38,6 +38,7 @@ import platform
 import subprocess
 import sys
 import time
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -199,11 +200,8 @@ def sources_elsewhere(package_dir: str, family: str, threads: int, args: argpars
         "import train_throughput as tt; a = sys.argv[3:]; "
         "print(json.dumps(tt.measure_sources(a[0], *map(int, a[1:5]), paper=a[5] == '1')))"
     )
-    here = os.path.dirname(os.path.abspath(__file__))
     n_updates = max(2, args.updates // 10)
-    argv = [package_dir, here, family, str(threads), str(args.steps), str(args.n_envs), str(n_updates), str(int(args.paper))]
-    out = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, check=True).stdout
-    return json.loads(out.strip().splitlines()[-1])
+    return _json_elsewhere(code, package_dir, family, threads, args.steps, args.n_envs, n_updates, int(args.paper))
 
 
 def measure_elsewhere(package_dir: str, task: str, threads: int, args: argparse.Namespace) -> dict:
@@ -213,8 +211,13 @@ def measure_elsewhere(package_dir: str, task: str, threads: int, args: argparse.
         "import train_throughput as tt; "
         "print(json.dumps(tt.measure(sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6]), int(sys.argv[7]))))"
     )
+    return _json_elsewhere(code, package_dir, task, threads, args.steps, args.n_envs, args.updates)
+
+
+def _json_elsewhere(code: str, package_dir: str, *args: Any) -> dict:
+    """The JSON that ``code`` prints last, run in a subprocess with ``package_dir`` and this folder on its path."""
     here = os.path.dirname(os.path.abspath(__file__))
-    argv = [package_dir, here, task, str(threads), str(args.steps), str(args.n_envs), str(args.updates)]
+    argv = [package_dir, here, *map(str, args)]
     out = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, check=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 

@@ -9,3 +9,14 @@ FAST = {
     "seed": 0,
     "phase1_kwargs": {"steps": 200, "updates": 5},
 }
+
+
+def set_at(index, value):
+    """A function that returns a copy of an array with ``array[index] = value`` (a malformed saved state)."""
+
+    def change(array):
+        array = array.copy()
+        array[index] = value
+        return array
+
+    return change

@@ -25,7 +25,7 @@ from sb3_mattar.common.vec_env import make_team_vec_env
 from sb3_mattar.mattar.phase1 import train_explainer
 from sb3_mattar.mattar.transfer import fit_task_weights
 from sb3_mattar.mattar.transitions import collect_random_transitions
-from tests._settings import FAST
+from tests._settings import FAST, set_at
 
 TASK = "mattar/Spread-2-v0"
 NO_REP = {**{k: v for k, v in FAST.items() if not k.startswith("repr")}, "use_task_rep": False}
@@ -350,25 +350,16 @@ def test_predict_rejects_a_mask_without_available_action(trained):
         trained.predict(obs, task_id=TASK)
 
 
-def _with(index, value):
-    def change(state):
-        state = state.copy()
-        state[index] = value
-        return state
-
-    return change
-
-
 @pytest.mark.parametrize(
     ("change", "message"),
     [
         (lambda s: np.zeros((5, 5, 5)), r"has shape \(5, 5, 5\), expected shape \(2, 2, 65\) \(.*agents, state_dim\]: 64 GRU"),
         (lambda s: s[0, 0], r"has shape \(65,\), expected shape \(2, 2, 65\)"),
         (lambda s: "zeros", r"state \(the recurrent state the previous predict call returned.*\) is a str"),
-        (_with((1, 0, 3), np.nan), r"state \(.*\) is nan at index \(1, 0, 3\): a recurrent state is finite"),
-        (_with((1, 0, 3), 1e30), r"holds 1e\+30 at index \(1, 0, 3\): GRU state values lie in \[-1, 1\]"),
-        (_with((0, 1, 64), 1e30), r"previous action code 1e\+30 at index \(0, 1, 64\): codes are whole numbers in \[0, 5\]"),
-        (_with((0, 1, 64), 2.5), r"previous action code 2.5 at index \(0, 1, 64\)"),
+        (set_at((1, 0, 3), np.nan), r"state \(.*\) is nan at index \(1, 0, 3\): a recurrent state is finite"),
+        (set_at((1, 0, 3), 1e30), r"holds 1e\+30 at index \(1, 0, 3\): GRU state values lie in \[-1, 1\]"),
+        (set_at((0, 1, 64), 1e30), r"previous action code 1e\+30 at index \(0, 1, 64\): codes are whole numbers in \[0, 5\]"),
+        (set_at((0, 1, 64), 2.5), r"previous action code 2.5 at index \(0, 1, 64\)"),
     ],
 )
 def test_predict_checks_the_recurrent_state(trained, change, message):

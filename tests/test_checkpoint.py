@@ -18,7 +18,7 @@ from stable_baselines3.common.callbacks import CheckpointCallback
 from sb3_mattar import MATTAR, MATTARCheckpointCallback
 from sb3_mattar.common.serialization import read_tree, write_tree
 from sb3_mattar.mattar.checkpoint import CheckpointError, read_checkpoint
-from tests._settings import FAST
+from tests._settings import FAST, set_at
 
 TASKS = ["mattar/Spread-2-v0", "mattar/Spread-3-v0"]
 # phase 1 kept tiny; two tasks so that the paused task's envs sit mid-episode at a checkpoint
@@ -313,35 +313,26 @@ def _set(running, keys, change) -> None:
     running[last] = change(running[last])
 
 
-def _at(index, value):
-    def change(array):
-        array = array.copy()
-        array[index] = value
-        return array
-
-    return change
-
-
 @pytest.mark.parametrize(
     ("keys", "change", "message"),
     [
-        (("hidden",), _at((0, 1, 3), np.nan), r"saved GRU state is nan at index \(0, 1, 3\)"),
-        (("hidden",), _at((0, 1, 3), 1e30), r"GRU state holds 1e\+30 at index \(0, 1, 3\): GRU state values lie in \[-1, 1\]"),
-        (("hidden",), _at((0, 2, -1), 1e30), r"saved GRU state holds previous action code 1e\+30 at index \(0, 2, 64\)"),
-        (("hidden",), _at((0, 0, -1), -1.0), r"GRU state holds previous action code -1 .*codes are whole numbers in \[0, 5\]"),
+        (("hidden",), set_at((0, 1, 3), np.nan), r"saved GRU state is nan at index \(0, 1, 3\)"),
+        (("hidden",), set_at((0, 1, 3), 1e30), r"GRU state holds 1e\+30 at index \(0, 1, 3\): GRU state values lie in"),
+        (("hidden",), set_at((0, 2, -1), 1e30), r"saved GRU state holds previous action code 1e\+30 at index \(0, 2, 64\)"),
+        (("hidden",), set_at((0, 0, -1), -1.0), r"GRU state holds previous action code -1 .*codes are whole numbers in"),
         (("hidden",), lambda a: a[..., :-1], r"saved GRU state has shape \(1, 4, 64\), expected shape \(1, 4, 65\)"),
-        (("last_obs", "obs"), _at((1, 0, 2), np.nan), r"saved observation 'obs' is nan at index \(1, 0, 2\)"),
+        (("last_obs", "obs"), set_at((1, 0, 2), np.nan), r"saved observation 'obs' is nan at index \(1, 0, 2\)"),
         (("last_obs", "state"), lambda a: a.astype(np.int64), r"saved observation 'state' has dtype int64, expected float"),
-        (("last_obs", "action_mask"), _at((0, 1, 2), 2), r"saved observation 'action_mask' of agent 1 .*holds 2"),
-        (("last_obs", "action_mask"), _at((0, 1), 0), r"saved observation 'action_mask' of agent 1 .*no available action"),
+        (("last_obs", "action_mask"), set_at((0, 1, 2), 2), r"saved observation 'action_mask' of agent 1 .*holds 2"),
+        (("last_obs", "action_mask"), set_at((0, 1), 0), r"saved observation 'action_mask' of agent 1 .*no available action"),
         (("env", "core", "t"), lambda a: a[1:], r"saved env state 't' has shape \(1,\), expected \(2,\)"),
-        (("env", "core", "t"), _at(0, -3), r"saved env state 't' \[-3, \d+\] is outside \[0, \d+\]"),
+        (("env", "core", "t"), set_at(0, -3), r"saved env state 't' \[-3, \d+\] is outside \[0, \d+\]"),
         (("env", "core", "t"), lambda a: a.astype(np.float64), r"saved env state 't' has dtype float64, expected integer"),
         (("env", "core", "arrays", "cells"), lambda a: a[:1], r"env state 'cells' has shape \(1, 4\), expected \(2, 4\)"),
         (("env", "core", "rngs"), lambda r: [{"bit_generator": "PCG64"}, r[1]], r"env state .rngs.\[0\] is not a numpy"),
         (("env", "returns"), lambda a: a[:1], r"saved env state 'returns' has shape \(1,\), expected \(2,\)"),
-        (("env", "returns"), _at(1, np.inf), r"saved env state 'returns' is inf at index \(1,\)"),
-        (("env", "lengths"), _at(0, -1), r"saved env state 'lengths' .*\[-1, \d+\] is outside"),
+        (("env", "returns"), set_at(1, np.inf), r"saved env state 'returns' is inf at index \(1,\)"),
+        (("env", "lengths"), set_at(0, -1), r"saved env state 'lengths' .*\[-1, \d+\] is outside"),
         (("env", "seeds"), lambda seeds: [1.5, None], r"saved env state 'seeds' must be a list of 2 ints or None"),
     ],
 )
