@@ -8,7 +8,7 @@
 Trains one MATTAR team policy on the eight source goals (phase 1: the representation explainer
 on random-policy data; phase 2: the policy conditioned on each source's fixed z), infers the
 unseen goal's representation as a mixture of the sources' (``adapt``), transfers zero-shot, and
-writes three figures to ``--out``:
+writes its figures to ``--out``:
 
 - ``weights.png``: mu, the weight of each source task in the unseen task's representation;
 - ``source_errors.png``: the forward model's prediction error on each source task when driven
@@ -29,6 +29,7 @@ import time
 import numpy as np
 
 from sb3_mattar import MATTAR
+from sb3_mattar.benchmark.spec import git_commit
 from sb3_mattar.common.team_env import TeamEnv
 from sb3_mattar.envs import make_parallel_env
 from sb3_mattar.envs.navigation import SOURCE_GOALS, START, UNSEEN_GOALS
@@ -54,9 +55,19 @@ TRAIN_KWARGS = {
     "exploration_steps": 20_000,
     "target_update_interval": 100,
     "buffer_size": 2000,
-    # 0.01 keeps mu graded between the two nearest goals; 0.1 (the default) drives it to one source
-    "transfer_kwargs": {"lambda_h": 0.01},
+    # mu's objective. On unseen goal 3 a blend of sources 3 and 4 fits the random-policy data better than either
+    # source alone (seed 0: prediction error 0.062 at mu 0.4 / 0.6, 0.070 for source 4 alone, 0.093 for source 3),
+    # and the policy reaches the goal from a z with >= 0.4 on source 3, not from source 4's. The locality term at
+    # the library's weight (lambda_loc=1) charges each weight with its source's own error, which favours source 4
+    # by more than the blend gains: mu ends one-hot on source 4 (seeds 0, 1, 3) and the goal is missed (0, 3).
+    # At 0.1 mu keeps the blend (docs/case_study/seeds/). lambda_h=0.01, not 0.1, for the same reason.
+    "transfer_kwargs": {"lambda_h": 0.01, "lambda_loc": 0.1},
 }
+# what a user of --quick sees (measured on seeds 0-4, docs/case_study/seeds/)
+EXPECTED = (
+    "every source 1.00; mu split over sources 3 and 4 (their two largest weights in 4 of seeds 0-4); "
+    "zero-shot success on the unseen goal 1.00 (in each of seeds 0-4)"
+)
 
 
 def rollout(model: MATTAR, task_id: str, goal: tuple[int, int], seed: int = 0) -> tuple[np.ndarray, bool]:
@@ -312,7 +323,9 @@ def main() -> None:
     os.makedirs(args.out, exist_ok=True)
     profile = PROFILES["quick" if args.quick else "full"]
     unseen = f"mattar/Navigation-unseen-{args.unseen}-v0"
-    print(f"Training MATTAR on {len(SOURCES)} Navigation goals ({profile['steps']} steps), unseen: {unseen}")
+    print(f"Training MATTAR on {len(SOURCES)} Navigation goals ({profile['steps']} steps), unseen: {unseen}, seed {args.seed}")
+    if args.quick and args.unseen == 3:
+        print(f"Expect: {EXPECTED}")
 
     start = time.time()
     progress = not args.no_progress
@@ -321,6 +334,8 @@ def main() -> None:
     sources_eval = source_success(model, args.seed, args.episodes)
     result, rep = zero_shot(model, unseen, profile, args.seed, args.episodes, progress)
     summary = {
+        "seed": args.seed,
+        "commit": git_commit(),
         "profile": profile,
         "train_kwargs": TRAIN_KWARGS,
         "unseen": unseen,
