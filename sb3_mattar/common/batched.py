@@ -71,6 +71,11 @@ class BatchedTaskCore(ABC):
                 self.rngs[i] = np.random.default_rng(seed)
             self.t[i] = 0
             self._reset_one(i, self.rngs[i], (options[k] if options is not None else None) or {})
+        self._after_reset()
+
+    def _after_reset(self) -> None:  # noqa: B027 - a hook: most cores need nothing here
+        """Called once after the copies of a :meth:`reset` have their new episodes (e.g. to update tables of all
+        copies at once, not once per copy)."""
 
     @abstractmethod
     def _reset_one(self, i: int, rng: np.random.Generator, options: dict[str, Any]) -> None:

@@ -24,7 +24,6 @@ Common rules (shared with Navigation, see :class:`GridCore`):
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -216,13 +215,7 @@ class GridCore(BatchedTaskCore):
         )
 
     # -- reset ----------------------------------------------------------------------------------
-    def reset(
-        self,
-        indices: Sequence[int] | np.ndarray | None = None,
-        seeds: Sequence[int | None] | None = None,
-        options: Sequence[dict[str, Any] | None] | None = None,
-    ) -> None:
-        super().reset(indices, seeds, options)
+    def _after_reset(self) -> None:
         # once for all the copies reset: once per copy would cost B^2 on a large batch
         self._update_pairs()
 
