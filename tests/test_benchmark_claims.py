@@ -42,12 +42,15 @@ def share_grid(out: str, config: dict) -> None:
     transfer_benchmark(out, config, run_fn=slow_fake_run, progress=False)
 
 
-def hold_claim(folder: str, seconds: float, taken) -> None:
-    """Hold a run's claim for a while, then end without a result (a run killed mid-training)."""
+def hold_claim(folder: str, seconds: float, taken, until: str | None = None) -> None:
+    """Hold a run's claim for ``seconds`` (or, with ``until``, until that file exists: at most ``seconds``), then end
+    without a result (a run killed mid-training)."""
     claim = RunClaim(folder)
     assert claim.acquire()
     taken.set()
-    time.sleep(seconds)
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and not (until is not None and os.path.exists(until)):
+        time.sleep(0.05 if until is not None else max(0.0, deadline - time.monotonic()))
     with open(os.path.join(folder, ENDED), "w") as f:
         f.write(str(time.time()))
     os._exit(0)  # no release: the kernel drops the lock when the process ends
@@ -139,7 +142,9 @@ def test_a_finetune_grid_goes_on_with_the_seeds_whose_z_is_ready_while_another_p
     config = {**tiny_config(seeds=2), "finetune_steps": 200}
     context = multiprocessing.get_context("spawn")
     taken = context.Event()
-    holder = context.Process(target=hold_claim, args=(os.path.join(out, "runs", "finetune_seed1"), 3.0, taken))
+    # held until seed 0's learning from scratch w/ repr. has started (however loaded the machine is)
+    until = os.path.join(out, "runs", "scratch_rep_seed0", PIDS)
+    holder = context.Process(target=hold_claim, args=(os.path.join(out, "runs", "finetune_seed1"), 120.0, taken, until))
     holder.start()
     assert taken.wait(timeout=60)
     data = finetune_benchmark(out, config, run_fn=noted_finetune_run, progress=False)
