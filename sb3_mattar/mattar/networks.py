@@ -159,7 +159,8 @@ class _PooledAttention(th.autograd.Function):
                 th.bmm(g_scores, emb, out=grad_qk[part])
             # both uses of emb in one product: a^T g_pooled + g_scores^T qk, then through the ReLU
             g_emb = th.bmm(th.cat([a, g_scores], 1).transpose(1, 2), th.cat([g_pooled, qk[part]], 1))
-            g_emb.masked_fill_(emb == 0, 0.0)
+            # ReLU's own backward kernel: a boolean mask (masked_fill with emb == 0) is ~30x slower on CPU
+            g_emb = th.ops.aten.threshold_backward(g_emb, emb, 0.0)
             grad_weight_t.addmm_(x.reshape(-1, width).T, g_emb.view(-1, g_emb.shape[-1]))
             if grad_tokens is not None:
                 th.matmul(g_emb, weight, out=grad_tokens[part])
