@@ -224,3 +224,33 @@ def test_bf16_autocast_loss_close_to_fp32(chunk_bytes, monkeypatch):
 def test_autocast_dtype_is_checked():
     with pytest.raises(ValueError, match="autocast_dtype"):
         make_policy(MockTeamEnv(n_agents=2), autocast_dtype="float8")
+
+
+@pytest.mark.parametrize("n_heads", [1, 2])
+def test_mean_self_attention_equals_eager(n_heads):
+    """The mixer's ``_MeanSelfAttention`` against softmax attention of every query, averaged over the present queries
+    with autograd: pooled values, mass and the gradients of the queries and the embeddings, with absent tokens and a
+    row where nothing is present."""
+    th.manual_seed(0)
+    rows, n_tokens, dim = 6, 5, 4
+    emb = th.randn(rows, n_tokens, dim).relu_().requires_grad_()
+    qk = th.randn(rows, n_tokens * n_heads, dim, requires_grad=True)
+    present = th.rand(rows, n_tokens) > 0.3
+    present[0] = True
+    present[2] = False  # nothing present in row 2
+    row = present.float() / present.float().sum(-1, keepdim=True).clamp(min=1.0)
+    pooled, mass = networks._MeanSelfAttention.apply(qk, emb, present, row)
+    scores = (qk.view(rows, n_tokens, n_heads, dim) @ emb.unsqueeze(1).transpose(-1, -2)).masked_fill(
+        ~present[:, None, None, :], -math.inf
+    )
+    weights = th.nan_to_num(th.softmax(scores, -1))  # [R, N, H, N]
+    mean = (weights * row[:, :, None, None]).sum(1)  # [R, H, N]
+    reference_out = (mean @ emb, mean.sum(-1))
+    assert th.equal(pooled[2], th.zeros_like(pooled[2])) and th.equal(mass[2], th.zeros(n_heads))
+    probe_p, probe_m = th.randn_like(pooled), th.randn_like(mass)
+    ours = th.autograd.grad((pooled * probe_p).sum() + (mass * probe_m).sum(), [qk, emb])
+    reference = th.autograd.grad((reference_out[0] * probe_p).sum() + (reference_out[1] * probe_m).sum(), [qk, emb])
+    _assert_close(pooled, reference_out[0], "pooled")
+    _assert_close(mass, reference_out[1], "mass")
+    for name, a, b in zip(["qk", "emb"], ours, reference, strict=True):
+        _assert_close(a, b, f"gradient of {name}")

@@ -167,6 +167,55 @@ class _PooledAttention(th.autograd.Function):
         return grad_tokens, grad_weight_t.T, grad_qk, None
 
 
+class _MeanSelfAttention(th.autograd.Function):
+    """Self-attention of every token over the tokens of its row, averaged over the present queries, pooled.
+
+    For row ``r`` with ``qk [R, N * H, E]`` (token-major, then head), embeddings ``emb [R, N, E]`` and the mean's
+    weights ``row [R, N]`` (no gradient): ``a_rihj = softmax_j(qk_rih . emb_rj)`` over the present tokens (zero
+    elsewhere), ``mean_rhj = sum_i row_ri a_rihj``, and the outputs ``pooled_rh = sum_j mean_rhj emb_rj`` and ``mass_rh
+    = sum_j mean_rhj``. The backward pass is written out for these shapes: the mean's gradient is the same for every
+    query, so the softmax's backward is a few passes over ``[R, N * H, N]``; the products read ``qk`` and ``emb`` as
+    stored, and with one head the pooling's gradient is a broadcast product, not a batch of rank-1 products (which
+    torch runs one row at a time). The same function as :meth:`EntityAttention.weights`, the mean and ``mean @ emb``
+    (``tests/test_fused_attention.py``).
+    """
+
+    @staticmethod
+    @th.amp.custom_fwd(device_type="cpu")
+    def forward(ctx, qk: th.Tensor, emb: th.Tensor, present: th.Tensor, row: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        rows, n_tokens, _ = emb.shape
+        n_heads = qk.shape[1] // n_tokens
+        scores = th.bmm(qk, emb.transpose(1, 2)).masked_fill_(~present.unsqueeze(1), MASKED_LOGIT)
+        a = scores.sub_(scores.amax(-1, keepdim=True)).exp_()
+        a.div_(a.sum(-1, keepdim=True)).mul_(present.unsqueeze(1))  # [R, N * H, N]
+        row = row.to(a.dtype)
+        mean = th.bmm(row.unsqueeze(1), a.view(rows, n_tokens, n_heads * n_tokens)).view(rows, n_heads, n_tokens)
+        ctx.save_for_backward(qk, emb, a, row, mean)
+        return th.bmm(mean, emb), mean.sum(-1)
+
+    @staticmethod
+    @th.amp.custom_bwd(device_type="cpu")
+    @th.autograd.function.once_differentiable
+    def backward(ctx, grad_pooled: th.Tensor, grad_mass: th.Tensor) -> tuple[th.Tensor | None, ...]:
+        qk, emb, a, row, mean = ctx.saved_tensors
+        rows, n_tokens, _ = emb.shape
+        n_heads = qk.shape[1] // n_tokens
+        grad_pooled = grad_pooled.to(a.dtype).contiguous()
+        # mass is 1, or 0 without a present token, whatever the scores: nothing flows back from it
+        g_mean = th.bmm(emb, grad_pooled.transpose(1, 2)).transpose(1, 2).contiguous()  # [R, H, N]
+        # one head: a broadcast product (bmm runs a batch of rank-1 products one row at a time)
+        mean_t = mean.transpose(1, 2)
+        grad_emb = mean_t * grad_pooled if n_heads == 1 else th.bmm(mean_t, grad_pooled)
+        a4 = a.view(rows, n_tokens, n_heads, n_tokens)
+        g = g_mean.unsqueeze(1)  # [R, 1, H, N]: every query's weights get it, times the query's row weight
+        # softmax: g_scores = a * (g - sum_j a g); absent keys have a = 0, absent queries row = 0
+        g_scores = (g - (a4 * g).sum(-1, keepdim=True)).mul_(a4).mul_(row.view(rows, n_tokens, 1, 1))
+        g_scores = g_scores.view(rows, n_tokens * n_heads, n_tokens)
+        grad_qk = th.bmm(g_scores, emb) if ctx.needs_input_grad[0] else None
+        grad_emb = grad_emb.baddbmm_(g_scores.transpose(1, 2), qk) if ctx.needs_input_grad[1] else None
+        return grad_qk, grad_emb, None, None
+
+
 class EntityEmbedding(nn.Module):
     """Per-type entity embeddings ``e_j = ReLU(W^g x_j + b^g)`` for every token ``x_j`` of type ``g``.
 
@@ -530,12 +579,14 @@ class AttentionMixer(nn.Module):
         emb, present = self.entities(tokens, groups)  # [B, T, N, d]
         b, t, n_tokens, _ = emb.shape
         qk = nn.functional.linear(emb, *self.attention.query_key_map())  # every token queries, every head
-        weights = self.attention.weights(qk.view(b, t, n_tokens * self.n_heads, -1), emb, present)
         # the mean over present tokens of their attention outputs = one attention with the mean weights
-        row = present.to(weights.dtype)
-        row = (row / row.sum(-1, keepdim=True).clamp(min=1.0)).view(b, t, n_tokens, 1, 1)
-        mean_weights = (weights.view(b, t, n_tokens, self.n_heads, n_tokens) * row).sum(2)  # [B, T, H, N]
-        h_state = self.attention.outputs(mean_weights @ emb, mean_weights.sum(-1))
+        row = present.to(emb.dtype)
+        row = row / row.sum(-1, keepdim=True).clamp(min=1.0)
+        flat = (b * t, n_tokens)
+        pooled, mass = _MeanSelfAttention.apply(
+            qk.view(b * t, n_tokens * self.n_heads, -1), emb.view(*flat, -1), present.view(flat), row.view(flat)
+        )
+        h_state = self.attention.outputs(pooled.view(b, t, *pooled.shape[1:]), mass.view(b, t, -1))
         # contiguous for hyper_w1 (see _contiguous_split)
         return h_state, emb[..., _group_slice(groups, self.agent_group), :].contiguous()
 
