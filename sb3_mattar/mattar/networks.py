@@ -157,8 +157,12 @@ class _PooledAttention(th.autograd.Function):
             g_scores = g_a.sub_((a * g_a).sum(-1, keepdim=True)).mul_(a)
             if grad_qk is not None:
                 th.bmm(g_scores, emb, out=grad_qk[part])
-            # both uses of emb in one product: a^T g_pooled + g_scores^T qk, then through the ReLU
-            g_emb = th.bmm(th.cat([a, g_scores], 1).transpose(1, 2), th.cat([g_pooled, qk[part]], 1))
+            # both uses of emb: a^T g_pooled + g_scores^T qk (one head: broadcast products, faster than a product of
+            # width 2), then through the ReLU
+            if a.shape[1] == 1:
+                g_emb = th.addcmul(a.transpose(1, 2) * g_pooled, g_scores.transpose(1, 2), qk[part])
+            else:
+                g_emb = th.bmm(th.cat([a, g_scores], 1).transpose(1, 2), th.cat([g_pooled, qk[part]], 1))
             # ReLU's own backward kernel: a boolean mask (masked_fill with emb == 0) is ~30x slower on CPU
             g_emb = th.ops.aten.threshold_backward(g_emb, emb, 0.0)
             grad_weight_t.addmm_(x.reshape(-1, width).T, g_emb.view(-1, g_emb.shape[-1]))
