@@ -200,7 +200,7 @@ def sources_elsewhere(package_dir: str, family: str, threads: int, args: argpars
         "import train_throughput as tt; a = sys.argv[3:]; "
         "print(json.dumps(tt.measure_sources(a[0], *map(int, a[1:5]), paper=a[5] == '1')))"
     )
-    n_updates = max(2, args.updates // 10)
+    n_updates = max(2, args.source_updates)
     return _json_elsewhere(code, package_dir, family, threads, args.steps, args.n_envs, n_updates, int(args.paper))
 
 
@@ -241,6 +241,13 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, default=10_000, help="env steps timed inside learn()")
     parser.add_argument("--n-envs", type=int, default=8)
     parser.add_argument("--updates", type=int, default=50, help="updates timed alone for ms per update")
+    parser.add_argument(
+        "--source-updates",
+        type=int,
+        default=5,
+        help="updates per task and round timed on the four-source sets (a summed update: a quarter as many); "
+        "more give steadier figures on a shared machine",
+    )
     parser.add_argument("--compare-with", default=None, help="folder holding another copy of sb3_mattar/ (the baseline)")
     parser.add_argument("--rounds", type=int, default=1, help="alternating rounds with --compare-with")
     parser.add_argument(
@@ -296,7 +303,7 @@ def source_sets(args: argparse.Namespace) -> tuple[list[dict], list[dict]]:
                     threads,
                     args.steps,
                     args.n_envs,
-                    max(2, args.updates // 10),
+                    max(2, args.source_updates),
                     paper=args.paper,
                     autocast_dtype=args.autocast_dtype,
                 )
